@@ -1,0 +1,1 @@
+//! KD-tree neighbour search (kNN and radius, with neighbour caps).

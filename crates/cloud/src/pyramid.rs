@@ -1,0 +1,1 @@
+//! The stack-mode multi-stage neighbour pyramid (reference §2.1).

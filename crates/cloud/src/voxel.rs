@@ -1,0 +1,1 @@
+//! Deterministic voxel-grid subsampling.

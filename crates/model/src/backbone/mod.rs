@@ -1,0 +1,1 @@
+//! The E2PN backbone (reference §3).

@@ -1,0 +1,1 @@
+//! Model configuration (TOML, official key names).

@@ -1,0 +1,1 @@
+//! The SE3ET pipeline, step by step as in the paper.

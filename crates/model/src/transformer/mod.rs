@@ -1,0 +1,1 @@
+//! The equivariant transformer (reference §4).

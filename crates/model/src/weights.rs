@@ -1,0 +1,1 @@
+//! Weights: safetensors with the official state-dict key names.

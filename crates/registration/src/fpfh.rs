@@ -1,0 +1,1 @@
+//! FPFH features (Rusu et al. 2009) as Open3D defines them.

@@ -1,0 +1,1 @@
+//! ICP, point-to-point and point-to-plane.

@@ -1,0 +1,14 @@
+//! Classical registration and evaluation: correspondence and feature RANSAC, ICP, normals and FPFH,
+//! the global FPFH pipeline, and the metrics of the SE3ET evaluation (RR, IR, FMR, RRE, RTE).
+
+pub mod benchmark;
+pub mod error;
+pub mod fpfh;
+pub mod icp;
+pub mod matching;
+pub mod metrics;
+pub mod normals;
+pub mod pipeline;
+pub mod ransac;
+
+pub use error::RegistrationError;

@@ -1,0 +1,1 @@
+//! Correspondences from features: mutual nearest neighbours in feature space.

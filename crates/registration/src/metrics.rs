@@ -1,0 +1,1 @@
+//! Registration metrics as the reference evaluates them (reference §7).

@@ -1,0 +1,1 @@
+//! Normal estimation by PCA over k nearest neighbours.

@@ -1,0 +1,1 @@
+//! The global pipeline: voxel -> normals -> FPFH -> mutual matching -> RANSAC -> ICP.

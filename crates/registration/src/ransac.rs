@@ -1,0 +1,1 @@
+//! Correspondence RANSAC with Open3D semantics.

@@ -1,0 +1,9 @@
+//! One module per subcommand, each with its clap `Args` and a `run`.
+
+pub mod convert;
+pub mod downsample;
+pub mod equivariance;
+pub mod eval;
+pub mod info;
+pub mod register;
+pub mod synth;

@@ -1,0 +1,58 @@
+//! The `se3et` command-line tool.
+
+use clap::{Parser, Subcommand};
+
+mod commands;
+
+/// SE(3)-equivariant point cloud registration.
+#[derive(Parser)]
+#[command(name = "se3et", version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Print a point cloud's format, point count, bounds and fields.
+    Info(commands::info::Args),
+    /// Convert a point cloud between formats (chosen by extension).
+    Convert(commands::convert::Args),
+    /// Voxel-grid subsample a point cloud.
+    Downsample(commands::downsample::Args),
+    /// Register two point clouds and print `ref_from_src`.
+    Register(commands::register::Args),
+    /// Evaluate registration over a benchmark's pairs.
+    Eval(commands::eval::Args),
+    /// Generate synthetic scan pairs with ground truth.
+    Synth(commands::synth::Args),
+    /// Measure the network's equivariance under the 24 octahedral rotations.
+    Equivariance(commands::equivariance::Args),
+}
+
+fn main() -> std::process::ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_env("SE3ET_LOG")
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Info(args) => commands::info::run(args),
+        Command::Convert(args) => commands::convert::run(args),
+        Command::Downsample(args) => commands::downsample::run(args),
+        Command::Register(args) => commands::register::run(args),
+        Command::Eval(args) => commands::eval::run(args),
+        Command::Synth(args) => commands::synth::run(args),
+        Command::Equivariance(args) => commands::equivariance::run(args),
+    };
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(err) => {
+            eprintln!("error: {err:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
