@@ -41,6 +41,19 @@ impl PointCloud {
             .position(|p| p.iter().any(|c| !c.is_finite()))
     }
 
+    /// The axis-aligned bounds `(min, max)` per axis, or `None` for an empty cloud.
+    ///
+    /// NaN coordinates are skipped (`f32::min`/`max` ignore them).
+    pub fn bounds(&self) -> Option<([f32; 3], [f32; 3])> {
+        let first = *self.points.first()?;
+        Some(self.points.iter().fold((first, first), |(lo, hi), p| {
+            (
+                [lo[0].min(p[0]), lo[1].min(p[1]), lo[2].min(p[2])],
+                [hi[0].max(p[0]), hi[1].max(p[1]), hi[2].max(p[2])],
+            )
+        }))
+    }
+
     /// The sub-cloud at `indices` (in that order), attributes included.
     ///
     /// # Panics
