@@ -1,1 +1,452 @@
-//! The global pipeline: voxel -> normals -> FPFH -> mutual matching -> RANSAC -> ICP.
+//! The global FPFH pipeline (the Open3D global-registration tutorial, with our own stages):
+//!
+//! 1. voxel-subsample both clouds (5 cm for 3DMatch);
+//! 2. estimate normals (hybrid search, 2 voxels, 30 neighbours), oriented towards the origin;
+//! 3. FPFH (hybrid search, 5 voxels, 100 neighbours);
+//! 4. mutual nearest neighbours in feature space;
+//! 5. correspondence RANSAC (1.5 voxels, edge-length and distance checkers, 100k iterations,
+//!    confidence 0.999);
+//! 6. point-to-plane ICP on the subsampled clouds (0.4 voxels).
+//!
+//! The result is a [`RegistrationResult`], the struct every registration method returns.
+
+use std::collections::BTreeMap;
+use std::time::Instant;
+
+use nalgebra::{Isometry3, Matrix4, Point3};
+use serde::{Deserialize, Serialize};
+
+use se3et_cloud::PointCloud;
+use se3et_cloud::voxel::{VoxelMode, voxel_subsample_points};
+
+use crate::RegistrationError;
+use crate::fpfh::{FpfhConfig, compute_fpfh};
+use crate::icp::{Icp, IcpConfig, IcpMethod};
+use crate::matching::{MatchConfig, match_features};
+use crate::normals::{
+    NeighborSearch, NormalConfig, NormalOrientation, PointIndex, check_points, estimate_normals,
+};
+use crate::ransac::{CorrespondenceRansac, RansacConfig};
+
+/// The outcome of a registration, whatever the method (FPFH pipeline or the SE3ET network).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RegistrationResult {
+    /// The estimate, `p_ref = ref_from_src · p_src`; serialised as 4 rows of 4.
+    #[serde(with = "isometry_rows")]
+    pub ref_from_src: Isometry3<f64>,
+    /// The method that produced it (`"fpfh"`, `"se3et"`).
+    pub method: String,
+    /// Number of putative correspondences given to the robust estimator.
+    pub num_correspondences: usize,
+    /// Share of those correspondences with residual below the inlier threshold under `ref_from_src`.
+    pub inlier_ratio: f64,
+    /// Wall-clock milliseconds per stage, plus `"total"`.
+    pub timings_ms: BTreeMap<String, f64>,
+    /// False when the estimate should not be trusted (see `warnings`).
+    pub reliable: bool,
+    /// Why the result may be unreliable, or what the pipeline had to work around.
+    pub warnings: Vec<String>,
+    /// Share of (subsampled) src points with a ref point within the inlier threshold under
+    /// `ref_from_src` (Open3D's `fitness`).
+    pub fitness: f64,
+    /// RMSE of those nearest-neighbour distances, metres (Open3D's `inlier_rmse`).
+    pub inlier_rmse_m: f64,
+    /// The putative correspondences as points (for IR/FMR against a ground truth); not
+    /// serialised, `None` when the method does not expose them.
+    #[serde(skip)]
+    pub correspondences: Option<CorrespondencePoints>,
+}
+
+/// Putative correspondences as point pairs: row `i` of both is one correspondence.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct CorrespondencePoints {
+    /// Reference side, in the ref frame.
+    pub ref_points: Vec<[f32; 3]>,
+    /// Source side, in the src frame.
+    pub src_points: Vec<[f32; 3]>,
+}
+
+/// Serde for an isometry as a row-major 4x4 `[[f64; 4]; 4]`.
+pub mod isometry_rows {
+    use nalgebra::{Isometry3, Matrix4};
+    use serde::{Deserialize, Deserializer, Serialize, Serializer, de::Error};
+
+    /// Writes the homogeneous matrix, one array per row.
+    ///
+    /// # Errors
+    /// Those of the serializer.
+    pub fn serialize<S: Serializer>(t: &Isometry3<f64>, s: S) -> Result<S::Ok, S::Error> {
+        super::matrix_rows(t).serialize(s)
+    }
+
+    /// Reads 4 rows of 4 and checks that they are a rigid transform.
+    ///
+    /// # Errors
+    /// When the matrix is not a rigid transform (see `se3et_geometry::se3::isometry_from_matrix`).
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Isometry3<f64>, D::Error> {
+        let rows = <[[f64; 4]; 4]>::deserialize(d)?;
+        let m = Matrix4::from_fn(|i, j| rows[i][j]);
+        se3et_geometry::se3::isometry_from_matrix(&m).map_err(D::Error::custom)
+    }
+}
+
+/// When a pipeline result is flagged unreliable.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct ReliabilityConfig {
+    /// Fewest RANSAC inliers for a trusted estimate. Default 12.
+    pub min_inliers: usize,
+    /// Lowest `fitness` for a trusted estimate. Default 0.05.
+    pub min_fitness: f64,
+}
+
+impl Default for ReliabilityConfig {
+    fn default() -> Self {
+        Self {
+            min_inliers: 12,
+            min_fitness: 0.05,
+        }
+    }
+}
+
+/// Settings of [`register_fpfh`]; radii and thresholds are multiples of the voxel size.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct FpfhPipelineConfig {
+    /// Voxel size in metres (3DMatch: 0.05).
+    pub voxel_size_m: f32,
+    /// Voxel rule. Default: centroid, as Open3D's `voxel_down_sample`.
+    pub voxel_mode: VoxelMode,
+    /// Normal search radius, in voxels (default 2).
+    pub normal_radius_factor: f64,
+    /// Normal search neighbour cap (default 30).
+    pub normal_max_nn: usize,
+    /// Normal orientation (default: towards the origin, the sensor of a 3DMatch fragment).
+    pub normal_orientation: NormalOrientation,
+    /// FPFH search radius, in voxels (default 5).
+    pub feature_radius_factor: f64,
+    /// FPFH search neighbour cap (default 100).
+    pub feature_max_nn: usize,
+    /// RANSAC inlier threshold, in voxels (default 1.5); also the threshold of `inlier_ratio`
+    /// and `fitness`.
+    pub distance_threshold_factor: f64,
+    /// Feature matching (default: mutual, KD-tree, one-way fallback below 9 mutual pairs).
+    pub matching: MatchConfig,
+    /// Correspondence RANSAC. Its `distance_threshold_m` and `seed` are replaced by
+    /// `distance_threshold_factor × voxel_size_m` and `seed`. Default: the Open3D tutorial's
+    /// 3 points, 100,000 iterations, confidence 0.999, edge-length checker 0.9, distance checker.
+    pub ransac: RansacConfig,
+    /// Refine with point-to-plane ICP on the subsampled clouds (default true).
+    pub icp_refine: bool,
+    /// ICP correspondence distance, in voxels (default 0.4, the Open3D tutorial).
+    pub icp_distance_factor: f64,
+    /// ICP iteration cap (default 30).
+    pub icp_max_iterations: usize,
+    /// Seed of every random choice (RANSAC sampling).
+    pub seed: u64,
+    /// When the result is flagged unreliable.
+    pub reliability: ReliabilityConfig,
+}
+
+impl Default for FpfhPipelineConfig {
+    fn default() -> Self {
+        Self {
+            voxel_size_m: 0.05,
+            voxel_mode: VoxelMode::Centroid,
+            normal_radius_factor: 2.0,
+            normal_max_nn: 30,
+            normal_orientation: NormalOrientation::default(),
+            feature_radius_factor: 5.0,
+            feature_max_nn: 100,
+            distance_threshold_factor: 1.5,
+            matching: MatchConfig::default(),
+            ransac: RansacConfig {
+                max_iterations: 100_000,
+                confidence: Some(0.999),
+                edge_length_checker: Some(0.9),
+                distance_checker: true,
+                ..RansacConfig::three_d_match()
+            },
+            icp_refine: true,
+            icp_distance_factor: 0.4,
+            icp_max_iterations: 30,
+            seed: 0,
+            reliability: ReliabilityConfig::default(),
+        }
+    }
+}
+
+impl FpfhPipelineConfig {
+    /// The RANSAC inlier threshold in metres.
+    pub fn distance_threshold_m(&self) -> f64 {
+        self.distance_threshold_factor * f64::from(self.voxel_size_m)
+    }
+
+    fn validate(&self) -> Result<(), RegistrationError> {
+        let invalid = |field, value: f64| {
+            Err(RegistrationError::InvalidConfig {
+                field,
+                reason: format!("must be finite and > 0, got {value}"),
+            })
+        };
+        let positive = |v: f64| v.is_finite() && v > 0.0;
+        if !positive(f64::from(self.voxel_size_m)) {
+            return invalid("voxel_size_m", f64::from(self.voxel_size_m));
+        }
+        for (field, value) in [
+            ("normal_radius_factor", self.normal_radius_factor),
+            ("feature_radius_factor", self.feature_radius_factor),
+            ("distance_threshold_factor", self.distance_threshold_factor),
+            ("icp_distance_factor", self.icp_distance_factor),
+        ] {
+            if !positive(value) {
+                return invalid(field, value);
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Stage timer that fills `timings_ms`.
+struct Stopwatch {
+    start: Instant,
+    last: Instant,
+    timings_ms: BTreeMap<String, f64>,
+}
+
+impl Stopwatch {
+    fn new() -> Self {
+        let now = Instant::now();
+        Self {
+            start: now,
+            last: now,
+            timings_ms: BTreeMap::new(),
+        }
+    }
+
+    fn lap(&mut self, stage: &str) {
+        let now = Instant::now();
+        self.timings_ms
+            .insert(stage.to_string(), (now - self.last).as_secs_f64() * 1e3);
+        self.last = now;
+    }
+
+    fn finish(mut self) -> BTreeMap<String, f64> {
+        self.timings_ms
+            .insert("total".into(), self.start.elapsed().as_secs_f64() * 1e3);
+        self.timings_ms
+    }
+}
+
+/// Registers `src` onto `ref_` with the global FPFH pipeline.
+///
+/// Returns a result with `reliable: false` and warnings when RANSAC found too few inliers or the
+/// clouds barely overlap under the estimate; it never returns an identity it did not estimate.
+///
+/// # Errors
+/// [`RegistrationError::EmptyInput`] / [`RegistrationError::NonFinite`] for empty or non-finite
+/// clouds, [`RegistrationError::TooFewPoints`] when a subsampled cloud has fewer points than a
+/// RANSAC sample, [`RegistrationError::InvalidConfig`] for bad settings,
+/// [`RegistrationError::Pipeline`] when a stage fails.
+pub fn register_fpfh(
+    ref_: &PointCloud,
+    src: &PointCloud,
+    config: &FpfhPipelineConfig,
+) -> Result<RegistrationResult, RegistrationError> {
+    config.validate()?;
+    check_points(&ref_.points, "ref cloud")?;
+    check_points(&src.points, "src cloud")?;
+    let voxel = f64::from(config.voxel_size_m);
+    let threshold = config.distance_threshold_m();
+    let mut clock = Stopwatch::new();
+    let mut warnings = Vec::new();
+
+    // 1. Voxel subsampling.
+    let subsample = |cloud: &PointCloud, what: &'static str| {
+        let points = voxel_subsample_points(&cloud.points, config.voxel_size_m, config.voxel_mode)
+            .map_err(|e| RegistrationError::Pipeline {
+                stage: "voxel",
+                reason: format!("{what}: {e}"),
+            })?;
+        if points.len() < config.ransac.ransac_n {
+            return Err(RegistrationError::TooFewPoints {
+                what,
+                got: points.len(),
+                need: config.ransac.ransac_n,
+            });
+        }
+        Ok(points)
+    };
+    let ref_points = subsample(ref_, "ref cloud after voxel subsampling")?;
+    let src_points = subsample(src, "src cloud after voxel subsampling")?;
+    clock.lap("voxel");
+
+    // 2. Normals.
+    let normal_config = NormalConfig {
+        search: NeighborSearch::Hybrid {
+            radius_m: config.normal_radius_factor * voxel,
+            max_nn: config.normal_max_nn,
+        },
+        orientation: config.normal_orientation,
+    };
+    let ref_normals = estimate_normals(&ref_points, &normal_config)?;
+    let src_normals = estimate_normals(&src_points, &normal_config)?;
+    clock.lap("normals");
+
+    // 3. FPFH.
+    let fpfh_config = FpfhConfig {
+        search: NeighborSearch::Hybrid {
+            radius_m: config.feature_radius_factor * voxel,
+            max_nn: config.feature_max_nn,
+        },
+    };
+    let ref_feats = compute_fpfh(&ref_points, &ref_normals, &fpfh_config)?;
+    let src_feats = compute_fpfh(&src_points, &src_normals, &fpfh_config)?;
+    clock.lap("fpfh");
+
+    // 4. Mutual matching in feature space.
+    let matches = match_features(&ref_feats, &src_feats, &config.matching)?;
+    if matches.fell_back_to_one_way {
+        warnings.push(format!(
+            "fewer than {} mutual feature matches: used the {} one-way matches",
+            config.matching.mutual_fallback_below,
+            matches.pairs.len()
+        ));
+    }
+    clock.lap("matching");
+
+    // 5. Correspondence RANSAC.
+    let ransac = CorrespondenceRansac::new(RansacConfig {
+        distance_threshold_m: threshold,
+        seed: config.seed,
+        ..config.ransac.clone()
+    })?;
+    let coarse = ransac.run_indexed(&src_points, &ref_points, &matches.pairs)?;
+    clock.lap("ransac");
+    if coarse.num_inliers < config.reliability.min_inliers {
+        warnings.push(format!(
+            "RANSAC found {} inliers among {} correspondences (fewer than {}): the clouds may not overlap",
+            coarse.num_inliers,
+            matches.pairs.len(),
+            config.reliability.min_inliers
+        ));
+    }
+
+    // 6. ICP refinement.
+    let mut ref_from_src = coarse.ref_from_src;
+    if config.icp_refine && coarse.num_inliers > 0 {
+        let icp = Icp::new(IcpConfig {
+            max_correspondence_distance_m: config.icp_distance_factor * voxel,
+            max_iterations: config.icp_max_iterations,
+            method: IcpMethod::PointToPlane,
+            ..IcpConfig::default()
+        })?;
+        match icp.run(&src_points, &ref_points, Some(&ref_normals), &ref_from_src) {
+            Ok(refined) => ref_from_src = refined.ref_from_src,
+            Err(e) => warnings.push(format!(
+                "ICP refinement failed, kept the RANSAC estimate: {e}"
+            )),
+        }
+        clock.lap("icp");
+    }
+
+    let inlier_ratio = correspondence_inlier_ratio(
+        &ref_points,
+        &src_points,
+        &matches.pairs,
+        &ref_from_src,
+        threshold,
+    );
+    let (fitness, inlier_rmse_m) =
+        fitness_and_rmse(&ref_points, &src_points, &ref_from_src, threshold)?;
+    if fitness < config.reliability.min_fitness {
+        warnings.push(format!(
+            "only {:.1}% of src points lie within {threshold:.3} m of ref under the estimate",
+            fitness * 100.0
+        ));
+    }
+    let reliable = coarse.num_inliers >= config.reliability.min_inliers
+        && fitness >= config.reliability.min_fitness;
+    for w in &warnings {
+        tracing::warn!("register_fpfh: {w}");
+    }
+    Ok(RegistrationResult {
+        ref_from_src,
+        method: "fpfh".into(),
+        num_correspondences: matches.pairs.len(),
+        inlier_ratio,
+        timings_ms: clock.finish(),
+        reliable,
+        warnings,
+        fitness,
+        inlier_rmse_m,
+        correspondences: Some(CorrespondencePoints {
+            ref_points: matches.pairs.iter().map(|p| ref_points[p[1]]).collect(),
+            src_points: matches.pairs.iter().map(|p| src_points[p[0]]).collect(),
+        }),
+    })
+}
+
+fn apply(t: &Isometry3<f64>, p: &[f32; 3]) -> Point3<f64> {
+    t * Point3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]))
+}
+
+fn to_point(p: &[f32; 3]) -> Point3<f64> {
+    Point3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]))
+}
+
+/// Share of `[src, ref]` pairs with `|T src - ref| < threshold`.
+fn correspondence_inlier_ratio(
+    ref_points: &[[f32; 3]],
+    src_points: &[[f32; 3]],
+    pairs: &[[usize; 2]],
+    ref_from_src: &Isometry3<f64>,
+    threshold: f64,
+) -> f64 {
+    if pairs.is_empty() {
+        return 0.0;
+    }
+    let inliers = pairs
+        .iter()
+        .filter(|[s, r]| {
+            (apply(ref_from_src, &src_points[*s]) - to_point(&ref_points[*r])).norm() < threshold
+        })
+        .count();
+    inliers as f64 / pairs.len() as f64
+}
+
+/// Open3D's `evaluate_registration`: share of src points with a ref point within `threshold`,
+/// and the RMSE of those distances.
+fn fitness_and_rmse(
+    ref_points: &[[f32; 3]],
+    src_points: &[[f32; 3]],
+    ref_from_src: &Isometry3<f64>,
+    threshold: f64,
+) -> Result<(f64, f64), RegistrationError> {
+    let index = PointIndex::new(ref_points)?;
+    let search = NeighborSearch::Knn { k: 1 };
+    let mut out = Vec::new();
+    let (mut count, mut sum_sq) = (0usize, 0.0f64);
+    for p in src_points {
+        let q = apply(ref_from_src, p);
+        index.search(&[q.x, q.y, q.z], &search, &mut out);
+        if let Some(&(_, d2)) = out.first()
+            && d2 < threshold * threshold
+        {
+            count += 1;
+            sum_sq += d2;
+        }
+    }
+    let rmse = if count > 0 {
+        (sum_sq / count as f64).sqrt()
+    } else {
+        0.0
+    };
+    Ok((count as f64 / src_points.len() as f64, rmse))
+}
+
+/// A row-major 4x4 of an isometry.
+pub fn matrix_rows(t: &Isometry3<f64>) -> [[f64; 4]; 4] {
+    let m: Matrix4<f64> = t.to_homogeneous();
+    std::array::from_fn(|i| std::array::from_fn(|j| m[(i, j)]))
+}

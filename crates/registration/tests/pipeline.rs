@@ -1,0 +1,198 @@
+//! The global FPFH pipeline on the demo pair (ground truth in data/demo/ref_from_src.txt) and on
+//! bad input.
+
+use std::path::Path;
+
+use nalgebra::{Isometry3, Matrix4, Translation3, UnitQuaternion, Vector3};
+use se3et_cloud::PointCloud;
+use se3et_registration::RegistrationError;
+use se3et_registration::metrics::{rre_deg, rte_m};
+use se3et_registration::pipeline::{FpfhPipelineConfig, RegistrationResult, register_fpfh};
+
+fn demo(name: &str) -> PointCloud {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../data/demo")
+        .join(name);
+    se3et_cloud::io::read(&path).unwrap()
+}
+
+fn demo_gt() -> Isometry3<f64> {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../data/demo/ref_from_src.txt");
+    let values: Vec<f64> = std::fs::read_to_string(path)
+        .unwrap()
+        .split_whitespace()
+        .map(|t| t.parse().unwrap())
+        .collect();
+    se3et_geometry::se3::isometry_from_matrix(&Matrix4::from_row_slice(&values)).unwrap()
+}
+
+fn moved(cloud: &PointCloud, t: &Isometry3<f64>) -> PointCloud {
+    PointCloud::from_points(se3et_geometry::se3::transform_points(t, &cloud.points))
+}
+
+#[test]
+fn demo_pair_registers_within_a_few_degrees_and_centimetres_of_the_ground_truth() {
+    let (ref_, src) = (demo("ref.npy"), demo("src.npy"));
+    let result = register_fpfh(&ref_, &src, &FpfhPipelineConfig::default()).unwrap();
+    let gt = demo_gt();
+    let (rre, rte) = (
+        rre_deg(&result.ref_from_src, &gt),
+        rte_m(&result.ref_from_src, &gt),
+    );
+    eprintln!("demo: RRE {rre:.3} deg, RTE {rte:.4} m, {result:?}");
+    assert!(rre < 3.0 && rte < 0.1, "RRE {rre} RTE {rte}");
+    assert!(result.reliable, "{:?}", result.warnings);
+    assert_eq!(result.method, "fpfh");
+    for stage in [
+        "voxel", "normals", "fpfh", "matching", "ransac", "icp", "total",
+    ] {
+        assert!(
+            result.timings_ms.contains_key(stage),
+            "missing timing {stage}"
+        );
+    }
+    let corr = result.correspondences.as_ref().unwrap();
+    assert_eq!(corr.ref_points.len(), result.num_correspondences);
+}
+
+#[test]
+fn a_randomly_rotated_src_is_registered_as_well_since_fpfh_is_rotation_invariant() {
+    let (ref_, src) = (demo("ref.npy"), demo("src.npy"));
+    let rotation = UnitQuaternion::from_axis_angle(&Vector3::y_axis(), 2.4)
+        * UnitQuaternion::from_axis_angle(&Vector3::x_axis(), -1.0);
+    let motion = Isometry3::from_parts(Translation3::new(0.3, -1.0, 0.5), rotation);
+    let src_moved = moved(&src, &motion);
+    let result = register_fpfh(&ref_, &src_moved, &FpfhPipelineConfig::default()).unwrap();
+    // p_ref = gt p_src = gt motion^-1 p_src_moved.
+    let gt = demo_gt() * motion.inverse();
+    let (rre, rte) = (
+        rre_deg(&result.ref_from_src, &gt),
+        rte_m(&result.ref_from_src, &gt),
+    );
+    assert!(rre < 3.0 && rte < 0.1, "RRE {rre} RTE {rte}");
+}
+
+#[test]
+fn the_same_seed_gives_the_same_estimate() {
+    let (ref_, src) = (demo("ref.npy"), demo("src.npy"));
+    let config = FpfhPipelineConfig {
+        seed: 7,
+        icp_refine: false,
+        ..FpfhPipelineConfig::default()
+    };
+    let a = register_fpfh(&ref_, &src, &config).unwrap();
+    let b = register_fpfh(&ref_, &src, &config).unwrap();
+    assert_eq!(a.ref_from_src, b.ref_from_src);
+    assert_eq!(a.num_correspondences, b.num_correspondences);
+    assert!(!a.timings_ms.contains_key("icp"));
+}
+
+#[test]
+fn identical_clouds_give_the_identity_flagged_reliable() {
+    let ref_ = demo("ref.npy");
+    let result = register_fpfh(&ref_, &ref_, &FpfhPipelineConfig::default()).unwrap();
+    let id = Isometry3::identity();
+    assert!(rre_deg(&result.ref_from_src, &id) < 0.1 && rte_m(&result.ref_from_src, &id) < 0.005);
+    assert!(result.reliable && result.fitness > 0.99 && result.inlier_ratio > 0.9);
+}
+
+#[test]
+fn clouds_without_overlap_are_flagged_unreliable_not_silently_accepted() {
+    // A flat floor patch against a sphere: nothing in common.
+    let floor: Vec<[f32; 3]> = (0..4000)
+        .map(|i| [(i % 80) as f32 * 0.025, (i / 80) as f32 * 0.025, 0.0])
+        .collect();
+    let sphere: Vec<[f32; 3]> = (0..4000)
+        .map(|i| {
+            let (u, v) = ((i % 80) as f32 / 80.0, (i / 80) as f32 / 50.0);
+            let (theta, phi) = (u * std::f32::consts::TAU, v * std::f32::consts::PI);
+            [
+                0.3 * phi.sin() * theta.cos(),
+                0.3 * phi.sin() * theta.sin() + 5.0,
+                0.3 * phi.cos(),
+            ]
+        })
+        .collect();
+    let result = register_fpfh(
+        &PointCloud::from_points(floor),
+        &PointCloud::from_points(sphere),
+        &FpfhPipelineConfig::default(),
+    );
+    match result {
+        Ok(r) => {
+            assert!(!r.reliable, "{r:?}");
+            assert!(!r.warnings.is_empty());
+        }
+        Err(e) => assert!(
+            matches!(e, RegistrationError::TooFewCorrespondences { .. }),
+            "{e}"
+        ),
+    }
+}
+
+#[test]
+fn empty_tiny_and_non_finite_clouds_give_typed_errors() {
+    let ref_ = demo("ref.npy");
+    let config = FpfhPipelineConfig::default();
+    let empty = PointCloud::default();
+    assert!(matches!(
+        register_fpfh(&ref_, &empty, &config),
+        Err(RegistrationError::EmptyInput { .. })
+    ));
+    let two = PointCloud::from_points(vec![[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]);
+    assert!(matches!(
+        register_fpfh(&two, &ref_, &config),
+        Err(RegistrationError::TooFewPoints { got: 2, .. })
+    ));
+    let mut nan = ref_.clone();
+    nan.points[10][1] = f32::NAN;
+    assert!(matches!(
+        register_fpfh(&ref_, &nan, &config),
+        Err(RegistrationError::NonFinite { index: 10, .. })
+    ));
+    let bad_voxel = FpfhPipelineConfig {
+        voxel_size_m: 0.0,
+        ..config
+    };
+    assert!(matches!(
+        register_fpfh(&ref_, &ref_, &bad_voxel),
+        Err(RegistrationError::InvalidConfig { .. })
+    ));
+}
+
+#[test]
+fn registration_result_json_has_the_contract_fields_and_round_trips() {
+    let t = Isometry3::from_parts(
+        Translation3::new(0.1, 0.2, 0.3),
+        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 0.5),
+    );
+    let result = RegistrationResult {
+        ref_from_src: t,
+        method: "fpfh".into(),
+        num_correspondences: 12,
+        inlier_ratio: 0.25,
+        timings_ms: [("total".to_string(), 3.5)].into_iter().collect(),
+        reliable: true,
+        warnings: vec![],
+        fitness: 0.5,
+        inlier_rmse_m: 0.01,
+        correspondences: None,
+    };
+    let json = serde_json::to_value(&result).unwrap();
+    let rows = json["ref_from_src"].as_array().unwrap();
+    assert_eq!(rows.len(), 4);
+    assert!((rows[0][3].as_f64().unwrap() - 0.1).abs() < 1e-12);
+    assert_eq!(rows[3], serde_json::json!([0.0, 0.0, 0.0, 1.0]));
+    for key in [
+        "method",
+        "num_correspondences",
+        "inlier_ratio",
+        "timings_ms",
+        "reliable",
+    ] {
+        assert!(json.get(key).is_some(), "{key}");
+    }
+    let back: RegistrationResult = serde_json::from_value(json).unwrap();
+    assert!((back.ref_from_src.translation.vector - t.translation.vector).norm() < 1e-12);
+    assert!(back.ref_from_src.rotation.angle_to(&t.rotation) < 1e-9);
+}
