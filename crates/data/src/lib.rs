@@ -1,2 +1,12 @@
 //! Datasets: 3DMatch/3DLoMatch and KITTI loaders for the official formats, synthetic indoor and
 //! outdoor scene generators, and the streaming training-pair API.
+
+pub mod error;
+pub mod kitti;
+pub mod pickle;
+pub mod stream;
+pub mod synth;
+pub mod threedmatch;
+pub mod torch;
+
+pub use error::{DataError, Result};

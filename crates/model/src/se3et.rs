@@ -1,1 +1,553 @@
-//! The SE3ET pipeline, step by step as in the paper.
+//! The SE3ET pipeline, step by step as in the paper (Lin, Zhu, Ghaffari, RA-L 2024, §IV;
+//! reference §2, §3, §4, §5): pyramid → E2PN backbone → equivariant transformer → superpoint
+//! matching → patches → optimal transport → fine matching → LGR (or RANSAC).
+//!
+//! ```text
+//! ref, src ──pyramid──▶ E2PN ──▶ feats_c (N_L, A, C) ──transformer──▶ f_ref, f_src (N, d)
+//!                         └────▶ feats_f (N_1, C_f)                       │ superpoint matching
+//!                                   │ patches (K nearest points per node) ◀┘
+//!                                   └─▶ scores / √C_f ──OT──▶ mutual top-k ──LGR──▶ ref_from_src
+//! ```
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::time::Instant;
+
+use burn::module::Module;
+use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
+use nalgebra::Isometry3;
+use se3et_cloud::pyramid::{Pyramid, build_pyramid};
+
+use crate::ModelError;
+use crate::backbone::{BackboneInput, BackboneOutput, E2pn, tables};
+use crate::config::{PoseEstimator, Se3etConfig};
+use crate::matching::{
+    CoarseMatches, FineMatches, LearnableLogOptimalTransport, NodePartition,
+    OptimalTransportConfig, PatchPairs, fine_matching_and_lgr, point_to_node_partition,
+    superpoint_matching,
+};
+use crate::transformer::{GeometricTransformer, TransformerInput, TransformerOutput};
+use crate::weights::{
+    DerivedTable, DerivedValues, LoadReport, load_module_from_bytes, module_to_bytes,
+    verify_derived_tables,
+};
+
+/// Prefixes of official KITTI modules that exist in its state dict but are never used in the
+/// forward pass (reference §8): accepted and ignored on load, not built, not counted.
+pub const UNUSED_OFFICIAL_PREFIXES: [&str; 2] = ["rotation_supervision.", "permutation_invariant."];
+
+/// The SE3ET network. Parameter paths are the official state-dict keys.
+#[derive(Module, Debug)]
+pub struct Se3et {
+    /// The E2PN backbone (`backbone.*`).
+    pub backbone: E2pn,
+    /// The equivariant transformer (`transformer.*`).
+    pub transformer: GeometricTransformer,
+    /// The learnable optimal transport (`optimal_transport.alpha`).
+    pub optimal_transport: LearnableLogOptimalTransport,
+    #[module(skip)]
+    config: Se3etConfig,
+}
+
+/// A stacked ref+src pyramid with the per-stage cloud lengths.
+#[derive(Debug, Clone)]
+pub struct StackedPyramid {
+    /// What the backbone consumes.
+    pub input: BackboneInput,
+    /// `[num_ref, num_src]` per stage.
+    pub lengths: Vec<[usize; 2]>,
+}
+
+impl StackedPyramid {
+    /// Wraps a pyramid built by `se3et_cloud::pyramid::build_pyramid`.
+    ///
+    /// # Errors
+    /// [`ModelError::InvalidInput`] if its tables do not fit its stages.
+    pub fn from_pyramid(pyramid: &Pyramid, device: &Device) -> Result<Self, ModelError> {
+        Self::new(
+            BackboneInput::from_pyramid(pyramid, device)?,
+            pyramid.lengths.clone(),
+        )
+    }
+
+    /// Checks the lengths against the stages.
+    ///
+    /// # Errors
+    /// [`ModelError::InvalidInput`] if a stage's lengths do not add up to its points or a cloud
+    /// is empty at some stage.
+    pub fn new(input: BackboneInput, lengths: Vec<[usize; 2]>) -> Result<Self, ModelError> {
+        if lengths.len() != input.num_stages() {
+            return Err(ModelError::InvalidInput(format!(
+                "{} stage lengths for {} stages",
+                lengths.len(),
+                input.num_stages()
+            )));
+        }
+        for (stage, (l, points)) in lengths.iter().zip(&input.points).enumerate() {
+            if l[0] + l[1] != points.len() || l[0] == 0 || l[1] == 0 {
+                return Err(ModelError::InvalidInput(format!(
+                    "stage {stage}: lengths {l:?} for {} stacked points (both clouds must be non-empty)",
+                    points.len()
+                )));
+            }
+        }
+        Ok(Self { input, lengths })
+    }
+}
+
+/// What [`Se3et::forward`] takes.
+#[derive(Debug, Clone)]
+pub enum Se3etInput {
+    /// Two clouds, already voxelised at `backbone.init_voxel_size`; the pyramid is built here.
+    Clouds {
+        /// The reference cloud.
+        ref_points: Vec<[f32; 3]>,
+        /// The source cloud.
+        src_points: Vec<[f32; 3]>,
+    },
+    /// A prebuilt stack-mode pyramid (boxed: it is much larger than two point lists).
+    Pyramid(Box<StackedPyramid>),
+}
+
+/// What [`Se3et::forward`] returns.
+#[derive(Debug, Clone)]
+pub struct Se3etOutput {
+    /// The estimated transform, `p_ref = ref_from_src · p_src`.
+    pub ref_from_src: Isometry3<f64>,
+    /// The fine correspondences (points and `exp` OT scores) and the LGR diagnostics.
+    pub correspondences: FineMatches,
+    /// The selected superpoint pairs.
+    pub coarse: CoarseMatches,
+    /// The pose estimator that produced `ref_from_src`.
+    pub estimator: PoseEstimator,
+    /// L2-normalised ref superpoint features `(N, d_out)`.
+    pub ref_feats_c: Tensor<2>,
+    /// L2-normalised src superpoint features `(M, d_out)`.
+    pub src_feats_c: Tensor<2>,
+    /// OT log assignment with dustbin of the selected patch pairs `(P, K + 1, K + 1)`.
+    pub matching_scores: Tensor<3>,
+    /// The backbone outputs (stacked ref+src, per stage).
+    pub backbone: BackboneOutput,
+    /// The transformer outputs (per block).
+    pub transformer: TransformerOutput,
+    /// `[num_ref, num_src]` per stage.
+    pub lengths: Vec<[usize; 2]>,
+    /// Milliseconds per stage: `pyramid`, `backbone`, `transformer`, `matching`, `pose`, `total`.
+    pub timings_ms: BTreeMap<String, f64>,
+}
+
+fn elapsed_ms(start: Instant) -> f64 {
+    start.elapsed().as_secs_f64() * 1e3
+}
+
+fn int_tensor(values: &[usize], device: &Device) -> Tensor<1, Int> {
+    let values: Vec<i64> = values.iter().map(|&v| v as i64).collect();
+    let n = values.len();
+    Tensor::from_data(TensorData::new(values, [n]), device)
+}
+
+fn points_tensor(points: &[[f32; 3]], device: &Device) -> Tensor<2> {
+    let n = points.len();
+    Tensor::from_data(
+        TensorData::new(
+            points.iter().flatten().copied().collect::<Vec<f32>>(),
+            [n, 3],
+        ),
+        device,
+    )
+}
+
+/// L2-normalises rows (`F.normalize(x, p=2, dim=1)`, eps 1e-12).
+fn l2_normalize(x: Tensor<2>) -> Tensor<2> {
+    let norm = x.clone().powi_scalar(2).sum_dim(1).sqrt().clamp_min(1e-12);
+    x / norm
+}
+
+/// The patches of the selected pairs on one side: points, validity and gathered features.
+struct PatchSide {
+    points: Vec<[f32; 3]>,
+    valid: Vec<bool>,
+    feats: Tensor<3>,
+}
+
+fn gather_patches(
+    partition: &NodePartition,
+    node_indices: &[usize],
+    points_f: &[[f32; 3]],
+    feats_f: Tensor<2>,
+) -> PatchSide {
+    let k = partition.point_limit;
+    let [n, c] = feats_f.dims();
+    let device = feats_f.device();
+    let mut indices = Vec::with_capacity(node_indices.len() * k);
+    let mut points = Vec::with_capacity(node_indices.len() * k);
+    let mut valid = Vec::with_capacity(node_indices.len() * k);
+    for &node in node_indices {
+        for slot in 0..k {
+            let index = partition.node_knn_indices[node * k + slot];
+            indices.push(index);
+            // The sentinel index n is the padded zero point / zero feature.
+            points.push(points_f.get(index).copied().unwrap_or([0.0; 3]));
+            valid.push(partition.node_knn_valid[node * k + slot]);
+        }
+    }
+    let padded = Tensor::cat(vec![feats_f, Tensor::zeros([1, c], &device)], 0);
+    let feats = padded
+        .select(0, int_tensor(&indices, &device))
+        .reshape([node_indices.len(), k, c]);
+    debug_assert!(indices.iter().all(|&i| i <= n));
+    PatchSide {
+        points,
+        valid,
+        feats,
+    }
+}
+
+impl Se3et {
+    /// Builds the network with random weights (seed the device RNG for reproducibility).
+    ///
+    /// # Errors
+    /// [`ModelError::Config`] if the config is invalid.
+    pub fn init(config: &Se3etConfig, device: &Device) -> Result<Self, ModelError> {
+        config.validate()?;
+        Ok(Self {
+            backbone: config.backbone.init(device)?,
+            transformer: config.geotransformer.init(device)?,
+            optimal_transport: OptimalTransportConfig {
+                num_iterations: config.model.num_sinkhorn_iterations,
+                init_alpha: 1.0,
+            }
+            .init(device),
+            config: config.clone(),
+        })
+    }
+
+    /// The configuration the network was built from.
+    pub fn config(&self) -> &Se3etConfig {
+        &self.config
+    }
+
+    /// Builds the network and loads official-key safetensors weights from `path`.
+    ///
+    /// Every parameter must be present with the right shape; every other key must be a frozen
+    /// table (checked against the recomputed one) or one of [`UNUSED_OFFICIAL_PREFIXES`].
+    ///
+    /// # Errors
+    /// [`ModelError::Io`], [`ModelError::Safetensors`], [`ModelError::MissingKeys`],
+    /// [`ModelError::ShapeMismatch`], [`ModelError::UnexpectedKeys`],
+    /// [`ModelError::DerivedTableMismatch`], or [`ModelError::Config`].
+    pub fn load(config: &Se3etConfig, path: &Path, device: &Device) -> Result<Self, ModelError> {
+        let bytes = std::fs::read(path).map_err(|source| ModelError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Self::load_bytes(config, bytes, "", path, device)
+    }
+
+    /// [`Se3et::load`] from bytes whose keys carry `prefix` (e.g. `"param."` in the fixtures);
+    /// `source` names them in errors.
+    ///
+    /// # Errors
+    /// As [`Se3et::load`].
+    pub fn load_bytes(
+        config: &Se3etConfig,
+        bytes: Vec<u8>,
+        prefix: &str,
+        source: &Path,
+        device: &Device,
+    ) -> Result<Self, ModelError> {
+        let mut model = Self::init(config, device)?;
+        let derived = model.derived_tables();
+        let prefixed: Vec<DerivedTable> = derived
+            .iter()
+            .map(|t| DerivedTable {
+                key: format!("{prefix}{}", t.key),
+                ..t.clone()
+            })
+            .collect();
+        verify_derived_tables(&bytes, &prefixed, source)?;
+        let report: LoadReport = load_module_from_bytes(&mut model, bytes, prefix, source)?;
+        let derived_keys: std::collections::BTreeSet<&str> =
+            derived.iter().map(|t| t.key.as_str()).collect();
+        let unexpected: Vec<String> = report
+            .unused_keys
+            .into_iter()
+            .filter(|key| {
+                !derived_keys.contains(key.as_str())
+                    && !UNUSED_OFFICIAL_PREFIXES.iter().any(|p| key.starts_with(p))
+            })
+            .collect();
+        if !unexpected.is_empty() {
+            return Err(ModelError::UnexpectedKeys {
+                path: source.to_path_buf(),
+                keys: unexpected,
+            });
+        }
+        Ok(model)
+    }
+
+    /// Saves the weights as safetensors under the official keys, frozen tables included.
+    ///
+    /// # Errors
+    /// [`ModelError::Safetensors`] or [`ModelError::Io`].
+    pub fn save(&self, path: &Path) -> Result<(), ModelError> {
+        let bytes = module_to_bytes(
+            self,
+            &self.derived_tables(),
+            &[("format", "pt"), ("model", self.config.name.as_str())],
+        )?;
+        std::fs::write(path, bytes).map_err(|source| ModelError::Io {
+            path: path.to_path_buf(),
+            source,
+        })
+    }
+
+    /// The official frozen, geometry-derived entries, recomputed from the config: per
+    /// convolution `kernel_points`, `anchors`, `quotient_anchors`, `kidx_rot`, `ridx_rot`
+    /// (reference §3.2–3.3), then the transformer's (`div_term`, `anchors_wignerD`,
+    /// `trace_idx_*`, ...).
+    pub fn derived_tables(&self) -> Vec<DerivedTable> {
+        let backbone = &self.config.backbone;
+        let mut blocks: Vec<(String, f64)> = Vec::new();
+        for stage in 1..=backbone.num_stages {
+            let names: &[usize] = if stage == 1 { &[1, 2] } else { &[1, 2, 3] };
+            for &j in names {
+                // A strided block (X_1, X > 1) convolves at the finer stage's radius.
+                let radius_stage = if stage > 1 && j == 1 {
+                    stage - 2
+                } else {
+                    stage - 1
+                };
+                blocks.push((format!("encoder{stage}_{j}"), backbone.radius(radius_stage)));
+            }
+        }
+        let directions = tables::unit_kernel_points();
+        let sections = tables::sections();
+        let kidx = tables::kidx_rot();
+        let ridx = tables::ridx_rot();
+        let quotient: Vec<f32> = (0..4)
+            .flat_map(|q| {
+                let (s, c) = (q as f64 * std::f64::consts::FRAC_PI_2).sin_cos();
+                [c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0].map(|v| v as f32)
+            })
+            .collect();
+        let anchors: Vec<f32> = sections
+            .iter()
+            .flat_map(|m| (0..9).map(move |e| m[(e / 3, e % 3)] as f32))
+            .collect();
+        let kidx_rot: Vec<i64> = (0..15 * 36).map(|e| kidx[e / 36][e % 6] as i64).collect();
+        let ridx_rot: Vec<i64> = (0..15 * 36)
+            .map(|e| ridx[(e % 36) / 6][e % 6] as i64)
+            .collect();
+        let mut out = Vec::new();
+        for (block, radius) in blocks {
+            let prefix = format!("backbone.{block}.interso3.conv");
+            let kernel_points: Vec<f32> = directions
+                .iter()
+                .flat_map(|d| [d.x, d.y, d.z].map(|v| (v * 0.7 * radius) as f32))
+                .collect();
+            out.push(DerivedTable {
+                key: format!("{prefix}.kernel_points"),
+                shape: vec![15, 3],
+                values: DerivedValues::F32(kernel_points),
+            });
+            out.push(DerivedTable {
+                key: format!("{prefix}.quotient_anchors"),
+                shape: vec![4, 3, 3],
+                values: DerivedValues::F32(quotient.clone()),
+            });
+            out.push(DerivedTable {
+                key: format!("{prefix}.anchors"),
+                shape: vec![6, 3, 3],
+                values: DerivedValues::F32(anchors.clone()),
+            });
+            out.push(DerivedTable {
+                key: format!("{prefix}.kidx_rot"),
+                shape: vec![15, 6, 6],
+                values: DerivedValues::I64(kidx_rot.clone()),
+            });
+            out.push(DerivedTable {
+                key: format!("{prefix}.ridx_rot"),
+                shape: vec![15, 6, 6],
+                values: DerivedValues::I64(ridx_rot.clone()),
+            });
+        }
+        for table in self.transformer.frozen_tables() {
+            let values = if table.key.contains("trace_idx_") {
+                DerivedValues::I64(table.values.iter().map(|&v| v as i64).collect())
+            } else {
+                DerivedValues::F32(table.values.iter().map(|&v| v as f32).collect())
+            };
+            out.push(DerivedTable {
+                key: format!("transformer.{}", table.key),
+                shape: table.shape,
+                values,
+            });
+        }
+        out
+    }
+
+    /// Registers src to ref.
+    ///
+    /// # Errors
+    /// [`ModelError::Cloud`] if the pyramid cannot be built (empty cloud, non-finite point),
+    /// [`ModelError::InvalidInput`] for inconsistent inputs, [`ModelError::Pose`] if no
+    /// correspondence survives fine matching.
+    pub fn forward(&self, input: Se3etInput, device: &Device) -> Result<Se3etOutput, ModelError> {
+        let config = &self.config;
+        let total = Instant::now();
+        let mut timings_ms = BTreeMap::new();
+
+        // 1. Stack-mode neighbour pyramid (reference §2.1).
+        let start = Instant::now();
+        let pyramid = match input {
+            Se3etInput::Clouds {
+                ref_points,
+                src_points,
+            } => {
+                let pyramid = build_pyramid(&ref_points, &src_points, &config.pyramid_config())?;
+                StackedPyramid::from_pyramid(&pyramid, device)?
+            }
+            Se3etInput::Pyramid(pyramid) => *pyramid,
+        };
+        if pyramid.input.num_stages() != config.backbone.num_stages {
+            return Err(ModelError::InvalidInput(format!(
+                "the pyramid has {} stages, the model {}",
+                pyramid.input.num_stages(),
+                config.backbone.num_stages
+            )));
+        }
+        timings_ms.insert("pyramid".to_string(), elapsed_ms(start));
+
+        // 2. E2PN backbone: equivariant coarse and invariant fine features (paper §IV-A, ref §3).
+        let start = Instant::now();
+        let backbone = self.backbone.forward(&pyramid.input)?;
+        timings_ms.insert("backbone".to_string(), elapsed_ms(start));
+
+        // 3. Superpoints (last stage) and fine points (stage 1), split ref | src (ref §2.2).
+        let last = pyramid.lengths.len() - 1;
+        let [num_ref_c, num_src_c] = pyramid.lengths[last];
+        let [num_ref_f, num_src_f] = pyramid.lengths[1];
+        let points_c = &pyramid.input.points[last];
+        let points_f = &pyramid.input.points[1];
+        let (ref_points_c, src_points_c) = points_c.split_at(num_ref_c);
+        let (ref_points_f, src_points_f) = points_f.split_at(num_ref_f);
+        let [_, num_anchors, coarse_dim] = backbone.feats_c.dims();
+        let [_, fine_dim] = backbone.feats_f.dims();
+        let ref_feats_f = backbone.feats_f.clone().slice([0..num_ref_f, 0..fine_dim]);
+        let src_feats_f = backbone
+            .feats_f
+            .clone()
+            .slice([num_ref_f..num_ref_f + num_src_f, 0..fine_dim]);
+
+        // 4. Geometric transformer on the equivariant superpoint features (paper §IV-B, ref §4).
+        let start = Instant::now();
+        let transformer = self.transformer.forward(TransformerInput {
+            ref_points: points_tensor(ref_points_c, device),
+            src_points: points_tensor(src_points_c, device),
+            ref_feats: backbone.feats_c.clone().slice([
+                0..num_ref_c,
+                0..num_anchors,
+                0..coarse_dim,
+            ]),
+            src_feats: backbone.feats_c.clone().slice([
+                num_ref_c..num_ref_c + num_src_c,
+                0..num_anchors,
+                0..coarse_dim,
+            ]),
+        })?;
+        let ref_feats_c = l2_normalize(transformer.ref_feats.clone());
+        let src_feats_c = l2_normalize(transformer.src_feats.clone());
+        timings_ms.insert("transformer".to_string(), elapsed_ms(start));
+
+        // 5. Patches: each fine point joins its nearest superpoint (ref §2.2).
+        let start = Instant::now();
+        let k = config.model.num_points_in_patch;
+        let ref_partition = point_to_node_partition(ref_points_f, ref_points_c, k)?;
+        let src_partition = point_to_node_partition(src_points_f, src_points_c, k)?;
+
+        // 6. Superpoint matching: dual-normalised top-N pairs (paper §IV-C, ref §5 step 2).
+        let coarse = superpoint_matching(
+            &ref_feats_c,
+            &src_feats_c,
+            &ref_partition.node_valid,
+            &src_partition.node_valid,
+            &config.coarse_matching,
+        )?;
+        if coarse.is_empty() {
+            return Err(ModelError::Pose(
+                "superpoint matching selected no pair (no non-empty patch in a cloud)".into(),
+            ));
+        }
+
+        // 7. Patch features and scores / √C_f (ref §5 step 3).
+        let ref_side = gather_patches(
+            &ref_partition,
+            &coarse.ref_indices,
+            ref_points_f,
+            ref_feats_f,
+        );
+        let src_side = gather_patches(
+            &src_partition,
+            &coarse.src_indices,
+            src_points_f,
+            src_feats_f,
+        );
+        let num_pairs = coarse.len();
+        let scores = ref_side
+            .feats
+            .matmul(src_side.feats.swap_dims(1, 2))
+            .div_scalar((fine_dim as f64).sqrt());
+
+        // 8. Learnable log-domain optimal transport with a dustbin (ref §5 step 4).
+        let mask = |valid: &[bool]| -> Tensor<2, Bool> {
+            Tensor::from_data(TensorData::new(valid.to_vec(), [num_pairs, k]), device)
+        };
+        let matching_scores =
+            self.optimal_transport
+                .forward(scores, mask(&ref_side.valid), mask(&src_side.valid));
+        let log_scores = matching_scores
+            .clone()
+            .slice([0..num_pairs, 0..k, 0..k])
+            .into_data()
+            .convert::<f32>()
+            .try_into_vec::<f32>()
+            .map_err(|error| ModelError::InvalidInput(format!("OT output: {error:?}")))?;
+        timings_ms.insert("matching".to_string(), elapsed_ms(start));
+
+        // 9. Fine matching (mutual top-k) and LGR, or RANSAC on the top-N (ref §5 steps 5-6).
+        let start = Instant::now();
+        let patches = PatchPairs {
+            num_points: k,
+            ref_points: ref_side.points,
+            src_points: src_side.points,
+            ref_valid: ref_side.valid,
+            src_valid: src_side.valid,
+        };
+        let correspondences = fine_matching_and_lgr(&patches, &log_scores, &config.fine_matching)?;
+        let ref_from_src = match config.pose.estimator {
+            PoseEstimator::Lgr => correspondences.ref_from_src,
+            PoseEstimator::Ransac => crate::matching::ransac::ransac_on_top_correspondences(
+                &correspondences,
+                &config.pose,
+            )?,
+        };
+        timings_ms.insert("pose".to_string(), elapsed_ms(start));
+        timings_ms.insert("total".to_string(), elapsed_ms(total));
+        tracing::debug!(?timings_ms, "se3et forward");
+
+        Ok(Se3etOutput {
+            ref_from_src,
+            correspondences,
+            coarse,
+            estimator: config.pose.estimator,
+            ref_feats_c,
+            src_feats_c,
+            matching_scores,
+            backbone,
+            transformer,
+            lengths: pyramid.lengths,
+            timings_ms,
+        })
+    }
+}

@@ -260,6 +260,10 @@ pub fn register_fpfh(
     let threshold = config.distance_threshold_m();
     let mut clock = Stopwatch::new();
     let mut warnings = Vec::new();
+    if ref_.points == src.points {
+        // Not an error (the identity is exact), but never a silent identity.
+        warnings.push("ref and src are the same cloud: the estimate is the identity".to_owned());
+    }
 
     // 1. Voxel subsampling.
     let subsample = |cloud: &PointCloud, what: &'static str| {

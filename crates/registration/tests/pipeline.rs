@@ -88,12 +88,13 @@ fn the_same_seed_gives_the_same_estimate() {
 }
 
 #[test]
-fn identical_clouds_give_the_identity_flagged_reliable() {
+fn identical_clouds_give_the_identity_flagged_reliable_with_a_warning() {
     let ref_ = demo("ref.npy");
     let result = register_fpfh(&ref_, &ref_, &FpfhPipelineConfig::default()).unwrap();
     let id = Isometry3::identity();
     assert!(rre_deg(&result.ref_from_src, &id) < 0.1 && rte_m(&result.ref_from_src, &id) < 0.005);
     assert!(result.reliable && result.fitness > 0.99 && result.inlier_ratio > 0.9);
+    assert!(result.warnings.iter().any(|w| w.contains("same cloud")));
 }
 
 #[test]

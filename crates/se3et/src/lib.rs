@@ -1,10 +1,88 @@
 //! se3et: SE(3)-equivariant registration of two partial point clouds (Lin, Zhu, Ghaffari, RA-L 2024).
 //!
-//! The facade over the workspace crates, re-exported here so that one dependency is enough.
+//! The facade over the workspace crates, re-exported here so that one dependency is enough, and
+//! [`register`], the one-call registration of two clouds.
 
 pub use se3et_cloud as cloud;
 pub use se3et_data as data;
 pub use se3et_geometry as geometry;
 #[cfg(feature = "network")]
 pub use se3et_model as model;
+#[cfg(feature = "network")]
+pub mod network;
 pub use se3et_registration as registration;
+
+pub use se3et_cloud::PointCloud;
+pub use se3et_registration::pipeline::{FpfhPipelineConfig, RegistrationResult};
+
+use serde::{Deserialize, Serialize};
+
+/// Registration methods.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Method {
+    /// The classical global pipeline: voxel, normals, FPFH, mutual matching, RANSAC, ICP.
+    #[default]
+    Fpfh,
+    /// The SE3ET network (wired by the model crate).
+    Se3et,
+}
+
+impl Method {
+    /// The name used in results and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Fpfh => "fpfh",
+            Self::Se3et => "se3et",
+        }
+    }
+}
+
+/// Options of [`register`].
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct RegisterOptions {
+    /// Which method registers the clouds (default: FPFH).
+    pub method: Method,
+    /// Settings of the FPFH pipeline (used by [`Method::Fpfh`]).
+    pub fpfh: FpfhPipelineConfig,
+}
+
+/// Errors of the facade.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// The classical pipeline failed.
+    #[error(transparent)]
+    Registration(#[from] se3et_registration::RegistrationError),
+    /// The method exists but is not available in this build or call.
+    #[error("method `{method}` is not available: {reason}")]
+    MethodUnavailable {
+        /// The method asked for.
+        method: &'static str,
+        /// Why.
+        reason: &'static str,
+    },
+}
+
+/// Registers `src` onto `ref_`: the result's `ref_from_src` maps src points into the ref frame.
+///
+/// # Errors
+/// [`Error::Registration`] for bad clouds or a failing stage, [`Error::MethodUnavailable`] for
+/// `Method::Se3et` until the network method is wired.
+pub fn register(
+    ref_: &PointCloud,
+    src: &PointCloud,
+    options: &RegisterOptions,
+) -> Result<RegistrationResult, Error> {
+    match options.method {
+        Method::Fpfh => Ok(se3et_registration::pipeline::register_fpfh(
+            ref_,
+            src,
+            &options.fpfh,
+        )?),
+        Method::Se3et => Err(Error::MethodUnavailable {
+            method: "se3et",
+            reason: "the se3et method needs the network feature and is wired by the model crate",
+        }),
+    }
+}

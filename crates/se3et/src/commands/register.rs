@@ -1,10 +1,252 @@
-//! `se3et register`.
+//! `se3et register`: register two clouds and print `ref_from_src`.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use nalgebra::{Isometry3, Matrix4};
+use se3et::registration::metrics::{rre_deg, rte_m};
+use se3et::{FpfhPipelineConfig, Method, PointCloud, RegisterOptions, RegistrationResult};
+
+/// Registration methods on the command line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum MethodArg {
+    /// Classical global pipeline: voxel, normals, FPFH, mutual matching, RANSAC, point-to-plane ICP.
+    Fpfh,
+    /// The SE3ET network (needs the `network` feature; uses --config, --weights, --random-init, --profile).
+    Se3et,
+}
+
+/// Method flags shared by `register` and `eval`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct MethodArgs {
+    /// Registration method.
+    #[arg(long, value_enum, default_value_t = MethodArg::Fpfh)]
+    pub method: MethodArg,
+    /// Voxel size of the FPFH pipeline, metres (radii and thresholds scale with it).
+    #[arg(long, default_value_t = 0.05)]
+    pub voxel_size: f32,
+    /// Seed of every random choice (RANSAC sampling).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Skip the ICP refinement of the FPFH pipeline (RANSAC estimate only).
+    #[arg(long)]
+    pub no_icp: bool,
+    /// (--method se3et) model configuration file (TOML).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// (--method se3et) network weights (safetensors or an official checkpoint).
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+    /// (--method se3et) run with randomly initialised weights (for timing and smoke tests).
+    #[arg(long)]
+    pub random_init: bool,
+    /// (--method se3et) add peak memory and per-stage network timings to the JSON `timings_ms`.
+    #[arg(long)]
+    pub profile: bool,
+}
+
+impl MethodArgs {
+    /// The FPFH pipeline settings these flags select.
+    pub fn fpfh_config(&self) -> FpfhPipelineConfig {
+        FpfhPipelineConfig {
+            voxel_size_m: self.voxel_size,
+            seed: self.seed,
+            icp_refine: !self.no_icp,
+            ..FpfhPipelineConfig::default()
+        }
+    }
+
+    /// Registers `src` onto `ref_` with the selected method; `seed` overrides `--seed`.
+    ///
+    /// This is the one method dispatch of the command line.
+    ///
+    /// # Errors
+    /// When the method fails or is not available.
+    pub fn register(
+        &self,
+        ref_: &PointCloud,
+        src: &PointCloud,
+        seed: u64,
+    ) -> anyhow::Result<RegistrationResult> {
+        match self.method {
+            MethodArg::Fpfh => {
+                let options = RegisterOptions {
+                    method: Method::Fpfh,
+                    fpfh: FpfhPipelineConfig {
+                        seed,
+                        ..self.fpfh_config()
+                    },
+                };
+                Ok(se3et::register(ref_, src, &options)?)
+            }
+            #[cfg(feature = "network")]
+            MethodArg::Se3et => {
+                let config_path = self.config.clone().context(
+                    "--method se3et needs --config FILE (e.g. configs/se3et_i_3dmatch.toml)",
+                )?;
+                let options = se3et::network::NetworkOptions {
+                    config_path,
+                    weights_path: self.weights.clone(),
+                    random_init: self.random_init,
+                    seed,
+                    profile: self.profile,
+                };
+                se3et::network::register_se3et(ref_, src, &options)
+            }
+            #[cfg(not(feature = "network"))]
+            MethodArg::Se3et => anyhow::bail!(
+                "this build of se3et has no network: rebuild with the default `network` feature, \
+                 or use --method fpfh"
+            ),
+        }
+    }
+}
 
 /// Arguments of `se3et register`.
-#[derive(clap::Args)]
-pub struct Args {}
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// Reference cloud (PLY, PCD, NPY, XYZ or KITTI .bin, by extension).
+    pub ref_path: PathBuf,
+    /// Source cloud, registered onto the reference.
+    pub src_path: PathBuf,
+    /// Method flags.
+    #[command(flatten)]
+    pub method: MethodArgs,
+    /// Write the result as JSON (ref_from_src rows, method, correspondences, timings, ...).
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// Write the source cloud transformed into the reference frame (format by extension).
+    #[arg(long)]
+    pub output_aligned: Option<PathBuf>,
+    /// Ground truth `ref_from_src` as a 4x4 text file (4 rows of 4 numbers); prints RRE and RTE.
+    #[arg(long)]
+    pub gt: Option<PathBuf>,
+}
+
+/// Reads a 4x4 transform written as 4 rows of 4 whitespace- or comma-separated numbers.
+///
+/// # Errors
+/// When the file is missing, malformed, or not a rigid transform.
+pub fn read_matrix_file(path: &Path) -> anyhow::Result<Isometry3<f64>> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let values: Vec<f64> = text
+        .split(|c: char| c.is_whitespace() || c == ',')
+        .filter(|t| !t.is_empty())
+        .map(|t| {
+            t.parse::<f64>()
+                .with_context(|| format!("{}: `{t}` is not a number", path.display()))
+        })
+        .collect::<anyhow::Result<_>>()?;
+    anyhow::ensure!(
+        values.len() == 16,
+        "{}: expected 16 numbers (a 4x4 matrix), found {}",
+        path.display(),
+        values.len()
+    );
+    let m = Matrix4::from_row_slice(&values);
+    se3et::geometry::se3::isometry_from_matrix(&m)
+        .with_context(|| format!("{}: not a rigid transform", path.display()))
+}
+
+/// Reads a cloud, naming the file in errors.
+///
+/// # Errors
+/// When the file cannot be read or parsed.
+pub fn read_cloud(path: &Path) -> anyhow::Result<PointCloud> {
+    se3et::cloud::io::read(path).with_context(|| format!("cannot read cloud {}", path.display()))
+}
+
+/// `cloud` with points (and normals) moved by `t`.
+pub fn transform_cloud(cloud: &PointCloud, t: &Isometry3<f64>) -> PointCloud {
+    let rotate = |n: &[f32; 3]| {
+        let v =
+            t.rotation * nalgebra::Vector3::new(f64::from(n[0]), f64::from(n[1]), f64::from(n[2]));
+        [v.x as f32, v.y as f32, v.z as f32]
+    };
+    PointCloud {
+        points: se3et::geometry::se3::transform_points(t, &cloud.points),
+        normals: cloud
+            .normals
+            .as_ref()
+            .map(|n| n.iter().map(rotate).collect()),
+        colors: cloud.colors.clone(),
+        intensity: cloud.intensity.clone(),
+    }
+}
+
+/// One-line summary of a result.
+pub fn summary_line(result: &RegistrationResult) -> String {
+    let total = result.timings_ms.get("total").copied().unwrap_or(f64::NAN);
+    let mut line = format!(
+        "method {}: {} correspondences, inlier ratio {:.3}, fitness {:.3}, inlier rmse {:.4} m, {total:.1} ms",
+        result.method,
+        result.num_correspondences,
+        result.inlier_ratio,
+        result.fitness,
+        result.inlier_rmse_m
+    );
+    if !result.reliable {
+        line.push_str(" [UNRELIABLE]");
+    }
+    line
+}
 
 /// Runs `se3et register`.
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("`se3et register` is not built yet")
+///
+/// # Errors
+/// On unreadable inputs, a failing registration, or unwritable outputs.
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let ref_cloud = read_cloud(&args.ref_path)?;
+    let src_cloud = read_cloud(&args.src_path)?;
+    let gt = args.gt.as_deref().map(read_matrix_file).transpose()?;
+    let result = args
+        .method
+        .register(&ref_cloud, &src_cloud, args.method.seed)
+        .with_context(|| {
+            format!(
+                "registering {} onto {}",
+                args.src_path.display(),
+                args.ref_path.display()
+            )
+        })?;
+
+    let mut out = std::io::stdout().lock();
+    writeln!(out, "ref_from_src (p_ref = T p_src):")?;
+    for row in se3et::registration::pipeline::matrix_rows(&result.ref_from_src) {
+        writeln!(
+            out,
+            "{:>14.9} {:>14.9} {:>14.9} {:>14.9}",
+            row[0], row[1], row[2], row[3]
+        )?;
+    }
+    writeln!(out, "{}", summary_line(&result))?;
+    for w in &result.warnings {
+        writeln!(out, "warning: {w}")?;
+    }
+    let mut json = serde_json::to_value(&result)?;
+    if let Some(gt) = &gt {
+        let (rre, rte) = (
+            rre_deg(&result.ref_from_src, gt),
+            rte_m(&result.ref_from_src, gt),
+        );
+        writeln!(
+            out,
+            "against ground truth: RRE {rre:.3} deg, RTE {rte:.4} m"
+        )?;
+        json["rre_deg"] = rre.into();
+        json["rte_m"] = rte.into();
+    }
+    if let Some(path) = &args.json {
+        json["ref"] = args.ref_path.display().to_string().into();
+        json["src"] = args.src_path.display().to_string().into();
+        std::fs::write(path, serde_json::to_string_pretty(&json)? + "\n")
+            .with_context(|| format!("cannot write {}", path.display()))?;
+    }
+    if let Some(path) = &args.output_aligned {
+        se3et::cloud::io::write(path, &transform_cloud(&src_cloud, &result.ref_from_src))
+            .with_context(|| format!("cannot write {}", path.display()))?;
+    }
+    Ok(())
 }

@@ -1,0 +1,326 @@
+//! The E2PN blocks (reference §3.5): GroupNorm over (channels, anchors, points), LeakyReLU(0.1),
+//! the unary, simple and ResNet-bottleneck blocks, max pooling and nearest upsampling.
+
+use burn::module::Param;
+use burn::nn::{Linear, LinearConfig};
+use burn::prelude::*;
+use burn::tensor::Int;
+
+use super::conv::{KpConvInterSo3Block, WeightParametrization};
+use super::geometry::ConvGeometry;
+
+/// GroupNorm epsilon of the official code (`nn.GroupNorm` default).
+pub const GROUP_NORM_EPS: f64 = 1e-5;
+/// Negative slope of every LeakyReLU in the backbone.
+pub const LEAKY_RELU_SLOPE: f64 = 0.1;
+
+/// LeakyReLU with slope 0.1.
+pub fn leaky_relu<const D: usize>(x: Tensor<D>) -> Tensor<D> {
+    burn::tensor::activation::leaky_relu(x, LEAKY_RELU_SLOPE)
+}
+
+/// The affine parameters of one `nn.GroupNorm` (state-dict `norm.weight`, `norm.bias`).
+#[derive(Module, Debug)]
+pub struct GroupNormParams {
+    /// Per-channel scale.
+    pub weight: Param<Tensor<1>>,
+    /// Per-channel shift.
+    pub bias: Param<Tensor<1>>,
+}
+
+impl GroupNormParams {
+    fn new(channels: usize, device: &Device) -> Self {
+        Self {
+            weight: Param::from_tensor(Tensor::ones([channels], device)),
+            bias: Param::from_tensor(Tensor::zeros([channels], device)),
+        }
+    }
+}
+
+/// Normalises `(M, C)` rows with statistics per channel group over all M rows.
+///
+/// # Shapes
+/// `x`: `(M, C)` -> `(M, C)`; `C` divisible by `num_groups`.
+fn group_norm_rows(x: Tensor<2>, params: &GroupNormParams, num_groups: usize) -> Tensor<2> {
+    let [m, c] = x.dims();
+    let grouped = x.reshape([m, num_groups, c / num_groups]);
+    let mean = grouped.clone().mean_dim(2).mean_dim(0);
+    let centred = grouped - mean;
+    let var = centred.clone().square().mean_dim(2).mean_dim(0);
+    let normalised = (centred / (var + GROUP_NORM_EPS).sqrt()).reshape([m, c]);
+    normalised * params.weight.val().reshape([1, c]) + params.bias.val().reshape([1, c])
+}
+
+/// `GroupNormEPN`: GroupNorm of `(N, A, C)` features with statistics over `C/G` channels × all
+/// anchors × all points of the stacked clouds (the official `(1, C, A, N)` reshape; eps 1e-5,
+/// affine).
+#[derive(Module, Debug)]
+pub struct GroupNormEpn {
+    /// The affine parameters (`norm.norm.*`).
+    pub norm: GroupNormParams,
+    /// Number of groups.
+    pub num_groups: usize,
+}
+
+impl GroupNormEpn {
+    /// Builds a GroupNorm with unit scale and zero shift.
+    ///
+    /// # Panics
+    /// Panics if `channels` is not divisible by `num_groups`.
+    pub fn new(num_groups: usize, channels: usize, device: &Device) -> Self {
+        assert!(
+            num_groups > 0 && channels.is_multiple_of(num_groups),
+            "{channels} channels in {num_groups} groups"
+        );
+        Self {
+            norm: GroupNormParams::new(channels, device),
+            num_groups,
+        }
+    }
+
+    /// Normalises equivariant features.
+    ///
+    /// # Shapes
+    /// `x`: `(N, A, C)` -> `(N, A, C)`.
+    pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+        let [n, a, c] = x.dims();
+        group_norm_rows(x.reshape([n * a, c]), &self.norm, self.num_groups).reshape([n, a, c])
+    }
+
+    /// Normalises invariant features (the kpconv `GroupNorm`, statistics over `C/G` × all points).
+    ///
+    /// # Shapes
+    /// `x`: `(N, C)` -> `(N, C)`.
+    pub fn forward_invariant(&self, x: Tensor<2>) -> Tensor<2> {
+        group_norm_rows(x, &self.norm, self.num_groups)
+    }
+}
+
+/// `UnaryBlockEPN`: `Linear` per (point, anchor) -> `GroupNormEPN` -> LeakyReLU unless `no_relu`.
+#[derive(Module, Debug)]
+pub struct UnaryBlockEpn {
+    /// The linear layer (`mlp`).
+    pub mlp: Linear,
+    /// The normalisation (`norm`).
+    pub norm: GroupNormEpn,
+    /// Whether the activation is skipped.
+    pub no_relu: bool,
+}
+
+impl UnaryBlockEpn {
+    /// Builds the block with PyTorch's default `nn.Linear` init.
+    pub fn new(
+        in_dim: usize,
+        out_dim: usize,
+        group_norm: usize,
+        no_relu: bool,
+        device: &Device,
+    ) -> Self {
+        Self {
+            mlp: LinearConfig::new(in_dim, out_dim).init(device),
+            norm: GroupNormEpn::new(group_norm, out_dim, device),
+            no_relu,
+        }
+    }
+
+    /// # Shapes
+    /// `x`: `(N, A, Cin)` -> `(N, A, Cout)`.
+    pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+        let y = self.norm.forward(self.mlp.forward(x));
+        if self.no_relu { y } else { leaky_relu(y) }
+    }
+}
+
+/// `SimpleBlockEPN`: `KPConvInterSO3Block` (conv, GN, LReLU) followed by a second GN and LReLU.
+#[derive(Module, Debug)]
+pub struct SimpleBlockEpn {
+    /// Conv block (`interso3`).
+    pub interso3: KpConvInterSo3Block,
+    /// The second normalisation (`norm`).
+    pub norm: GroupNormEpn,
+}
+
+impl SimpleBlockEpn {
+    /// Builds the block.
+    pub fn new(
+        in_dim: usize,
+        out_dim: usize,
+        group_norm: usize,
+        parametrization: WeightParametrization,
+        device: &Device,
+    ) -> Self {
+        Self {
+            interso3: KpConvInterSo3Block::new(
+                in_dim,
+                out_dim,
+                group_norm,
+                parametrization,
+                device,
+            ),
+            norm: GroupNormEpn::new(group_norm, out_dim, device),
+        }
+    }
+
+    /// # Shapes
+    /// `x`: `(S, 6, Cin)` -> `(P, 6, Cout)`.
+    pub fn forward(&self, x: Tensor<3>, geometry: &ConvGeometry) -> Tensor<3> {
+        leaky_relu(self.norm.forward(self.interso3.forward(x, geometry)))
+    }
+}
+
+/// `ResnetBottleneckBlockEPN` (`resnetb` / `resnetb_strided`), mid width `out / 4`.
+#[derive(Module, Debug)]
+pub struct ResnetBottleneckBlockEpn {
+    /// `in -> mid` unary (`unary1`).
+    pub unary1: UnaryBlockEpn,
+    /// `mid -> mid` conv block (`interso3`).
+    pub interso3: KpConvInterSo3Block,
+    /// The second normalisation after the conv block (`norm`).
+    pub norm: GroupNormEpn,
+    /// `mid -> out` unary without activation (`unary2`).
+    pub unary2: UnaryBlockEpn,
+    /// Shortcut projection when `in != out` (`skip_conv`).
+    pub skip_conv: Option<UnaryBlockEpn>,
+    /// Whether the block downsamples (max-pooled shortcut).
+    pub strided: bool,
+}
+
+impl ResnetBottleneckBlockEpn {
+    /// Builds the block.
+    pub fn new(
+        in_dim: usize,
+        out_dim: usize,
+        group_norm: usize,
+        strided: bool,
+        parametrization: WeightParametrization,
+        device: &Device,
+    ) -> Self {
+        let mid = out_dim / 4;
+        Self {
+            unary1: UnaryBlockEpn::new(in_dim, mid, group_norm, false, device),
+            interso3: KpConvInterSo3Block::new(mid, mid, group_norm, parametrization, device),
+            norm: GroupNormEpn::new(group_norm, mid, device),
+            unary2: UnaryBlockEpn::new(mid, out_dim, group_norm, true, device),
+            skip_conv: (in_dim != out_dim)
+                .then(|| UnaryBlockEpn::new(in_dim, out_dim, group_norm, true, device)),
+            strided,
+        }
+    }
+
+    /// # Shapes
+    /// `x`: `(S, 6, Cin)` -> `(P, 6, Cout)`; for a non-strided block `P = S`.
+    pub fn forward(&self, x: Tensor<3>, geometry: &ConvGeometry) -> Tensor<3> {
+        let y = self.unary1.forward(x.clone());
+        let y = self.interso3.forward(y, geometry);
+        let y = leaky_relu(self.norm.forward(y));
+        let y = self.unary2.forward(y);
+        let skip = if self.strided {
+            max_pool(x, geometry)
+        } else {
+            x
+        };
+        let shortcut = match &self.skip_conv {
+            Some(conv) => conv.forward(skip),
+            None => skip,
+        };
+        leaky_relu(y + shortcut)
+    }
+}
+
+/// Max over each query's neighbours, with a zero row for the sentinel (so padded rows are
+/// clamped at >= 0, as in the official `max_pool`).
+///
+/// # Shapes
+/// `x`: `(S, A, C)` -> `(P, A, C)`.
+pub fn max_pool(x: Tensor<3>, geometry: &ConvGeometry) -> Tensor<3> {
+    let [s, a, c] = x.dims();
+    let n = geometry.num_neighbors;
+    let x_pad = Tensor::cat(
+        vec![
+            x.reshape([s, a * c]),
+            Tensor::zeros([1, a * c], &geometry.indices.device()),
+        ],
+        0,
+    );
+    let chunk = (super::conv::CHUNK_FLOATS / (n * a * c)).max(1);
+    let mut outputs = Vec::new();
+    let mut start = 0;
+    while start < geometry.num_queries {
+        let end = (start + chunk).min(geometry.num_queries);
+        let idx = geometry.indices.clone().slice(start * n..end * n);
+        let gathered = x_pad
+            .clone()
+            .select(0, idx)
+            .reshape([end - start, n, a * c]);
+        outputs.push(gathered.max_dim(1).reshape([end - start, a, c]));
+        start = end;
+    }
+    Tensor::cat(outputs, 0)
+}
+
+/// Nearest upsampling: each fine point copies the features of its nearest coarse point (column 0
+/// of the upsampling table), zero for the sentinel.
+///
+/// # Shapes
+/// `x`: `(S, C)` coarse features, `nearest`: `(P)` indices -> `(P, C)`.
+pub fn nearest_upsample(x: Tensor<2>, nearest: Tensor<1, Int>) -> Tensor<2> {
+    let [_, c] = x.dims();
+    let device = x.device();
+    Tensor::cat(vec![x, Tensor::zeros([1, c], &device)], 0).select(0, nearest)
+}
+
+/// Max over anchors: the invariant features of `InvOutBlockEPN`.
+///
+/// # Shapes
+/// `x`: `(N, A, C)` -> `(N, C)`.
+pub fn max_over_anchors(x: Tensor<3>) -> Tensor<2> {
+    let [n, _, c] = x.dims();
+    x.max_dim(1).reshape([n, c])
+}
+
+/// The decoder `UnaryBlock`: `Linear` -> GroupNorm over (C/G channels × N points) -> LeakyReLU.
+#[derive(Module, Debug)]
+pub struct UnaryBlock {
+    /// The linear layer (`mlp`).
+    pub mlp: Linear,
+    /// The normalisation (`norm`).
+    pub norm: GroupNormEpn,
+}
+
+impl UnaryBlock {
+    /// Builds the block.
+    pub fn new(in_dim: usize, out_dim: usize, group_norm: usize, device: &Device) -> Self {
+        Self {
+            mlp: LinearConfig::new(in_dim, out_dim).init(device),
+            norm: GroupNormEpn::new(group_norm, out_dim, device),
+        }
+    }
+
+    /// # Shapes
+    /// `x`: `(N, Cin)` -> `(N, Cout)`.
+    pub fn forward(&self, x: Tensor<2>) -> Tensor<2> {
+        leaky_relu(self.norm.forward_invariant(self.mlp.forward(x)))
+    }
+}
+
+/// The decoder `LastUnaryBlock`: `Linear` only.
+#[derive(Module, Debug)]
+pub struct LastUnaryBlock {
+    /// The linear layer (`mlp`).
+    pub mlp: Linear,
+}
+
+impl LastUnaryBlock {
+    /// Builds the block.
+    pub fn new(in_dim: usize, out_dim: usize, device: &Device) -> Self {
+        Self {
+            mlp: LinearConfig::new(in_dim, out_dim).init(device),
+        }
+    }
+
+    /// # Shapes
+    /// `x`: `(N, Cin)` -> `(N, Cout)`.
+    pub fn forward(&self, x: Tensor<2>) -> Tensor<2> {
+        self.mlp.forward(x)
+    }
+}

@@ -1,0 +1,158 @@
+//! The fixed (gradient-free) geometry of one convolution call: neighbour indices and kernel-point
+//! influences, computed in plain Rust with rayon and uploaded once (reference §3.2, §3.4).
+
+use burn::prelude::*;
+use burn::tensor::{Int, TensorData};
+use rayon::prelude::*;
+
+use super::tables::{NUM_KERNEL_POINTS, kernel_points_f32};
+use crate::ModelError;
+
+/// A row-major neighbour table: `num_rows` query points times `num_cols` support indices, padded
+/// with `sentinel` (the number of support points).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct NeighborIndices {
+    /// Number of query points.
+    pub num_rows: usize,
+    /// Neighbours per query (the truncation limit).
+    pub num_cols: usize,
+    /// Support indices, row-major, `num_rows * num_cols` long.
+    pub indices: Vec<usize>,
+    /// The padding value, equal to the number of support points.
+    pub sentinel: usize,
+}
+
+impl NeighborIndices {
+    /// Checks the table against the number of query and support points.
+    ///
+    /// # Errors
+    /// [`ModelError::InvalidInput`] when the shape is inconsistent or an index is out of range.
+    pub fn validate(
+        &self,
+        what: &str,
+        num_queries: usize,
+        num_support: usize,
+    ) -> Result<(), ModelError> {
+        if self.num_rows != num_queries || self.indices.len() != self.num_rows * self.num_cols {
+            return Err(ModelError::InvalidInput(format!(
+                "{what}: table is {}x{} with {} entries, expected {num_queries} rows",
+                self.num_rows,
+                self.num_cols,
+                self.indices.len()
+            )));
+        }
+        if self.num_cols == 0 {
+            return Err(ModelError::InvalidInput(format!(
+                "{what}: table has no columns"
+            )));
+        }
+        if self.sentinel != num_support {
+            return Err(ModelError::InvalidInput(format!(
+                "{what}: sentinel {} differs from the number of support points {num_support}",
+                self.sentinel
+            )));
+        }
+        if let Some(bad) = self.indices.iter().find(|&&i| i > num_support) {
+            return Err(ModelError::InvalidInput(format!(
+                "{what}: index {bad} out of range (support has {num_support} points)"
+            )));
+        }
+        Ok(())
+    }
+
+    /// The first column (the nearest support point of every query).
+    pub fn first_column(&self) -> Vec<usize> {
+        self.indices
+            .chunks(self.num_cols)
+            .map(|row| row[0])
+            .collect()
+    }
+}
+
+/// Neighbour indices and kernel influences of one convolution call.
+///
+/// # Shapes
+/// - `indices`: `(P * n)` flat support indices, sentinel `S` for padding;
+/// - `influence_t`: `(P, 15, n)`, `h[p, j, k]` transposed.
+#[derive(Debug, Clone)]
+pub struct ConvGeometry {
+    /// Number of query points `P`.
+    pub num_queries: usize,
+    /// Neighbours per query `n`.
+    pub num_neighbors: usize,
+    /// Number of support points `S` (the sentinel value).
+    pub num_support: usize,
+    /// Flat neighbour indices into the zero-padded support features.
+    pub indices: Tensor<1, Int>,
+    /// Transposed influences `h[p, k, j]`.
+    pub influence_t: Tensor<3>,
+}
+
+impl ConvGeometry {
+    /// Computes the linear kernel influence `h = max(0, 1 - |(s_j - q_p) - kappa_k| / sigma)` with
+    /// `kappa = 0.7 · radius · unit kernel points` (reference §3.2); sentinel neighbours get zero.
+    ///
+    /// # Errors
+    /// [`ModelError::InvalidInput`] when the table does not fit the point sets or a point is not
+    /// finite.
+    pub fn new(
+        query_points: &[[f32; 3]],
+        support_points: &[[f32; 3]],
+        neighbors: &NeighborIndices,
+        radius: f64,
+        sigma: f64,
+        device: &Device,
+    ) -> Result<Self, ModelError> {
+        neighbors.validate(
+            "convolution neighbours",
+            query_points.len(),
+            support_points.len(),
+        )?;
+        if let Some(p) = query_points
+            .iter()
+            .chain(support_points)
+            .find(|p| p.iter().any(|c| !c.is_finite()))
+        {
+            return Err(ModelError::InvalidInput(format!(
+                "point {p:?} is not finite"
+            )));
+        }
+        if !(radius > 0.0 && sigma > 0.0) {
+            return Err(ModelError::Config(format!(
+                "radius {radius} and sigma {sigma} must be positive"
+            )));
+        }
+        let n = neighbors.num_cols;
+        let kernel = kernel_points_f32(radius);
+        let sigma = sigma as f32;
+        let mut influence = vec![0.0f32; query_points.len() * NUM_KERNEL_POINTS * n];
+        influence
+            .par_chunks_mut(NUM_KERNEL_POINTS * n)
+            .zip(neighbors.indices.par_chunks(n))
+            .zip(query_points.par_iter())
+            .for_each(|((out, row), q)| {
+                for (j, &s) in row.iter().enumerate() {
+                    let Some(sp) = support_points.get(s) else {
+                        continue;
+                    };
+                    let d = [sp[0] - q[0], sp[1] - q[1], sp[2] - q[2]];
+                    for (k, kp) in kernel.iter().enumerate() {
+                        let (x, y, z) = (d[0] - kp[0], d[1] - kp[1], d[2] - kp[2]);
+                        let dist = (x * x + y * y + z * z).sqrt();
+                        out[k * n + j] = (1.0 - dist / sigma).max(0.0);
+                    }
+                }
+            });
+        let indices: Vec<i64> = neighbors.indices.iter().map(|&i| i as i64).collect();
+        Ok(Self {
+            num_queries: query_points.len(),
+            num_neighbors: n,
+            num_support: support_points.len(),
+            indices: Tensor::from_data(TensorData::new(indices, [neighbors.indices.len()]), device),
+            influence_t: Tensor::from_data(
+                TensorData::new(influence, [query_points.len(), NUM_KERNEL_POINTS, n]),
+                device,
+            ),
+        })
+    }
+}

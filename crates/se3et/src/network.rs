@@ -1,0 +1,285 @@
+//! The learned SE3ET method: [`register_se3et`] loads a model (config + weights) and registers
+//! two clouds with it, returning the same [`RegistrationResult`] as the classical pipeline.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::Context;
+use se3et_cloud::PointCloud;
+use se3et_cloud::neighbors::KdTree;
+use se3et_cloud::voxel::{VoxelMode, voxel_subsample_points};
+use se3et_model::burn::tensor::Device;
+use se3et_model::config::Se3etConfig;
+use se3et_model::se3et::{Se3et, Se3etInput};
+use se3et_registration::pipeline::{CorrespondencePoints, RegistrationResult};
+
+/// How [`register_se3et`] obtains and runs the model.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NetworkOptions {
+    /// The model config (TOML, `configs/*.toml`).
+    pub config_path: PathBuf,
+    /// Safetensors weights with the official keys; required unless `random_init`.
+    pub weights_path: Option<PathBuf>,
+    /// Use randomly initialised weights (for timing and smoke tests; the estimate is meaningless).
+    pub random_init: bool,
+    /// Seed of the random initialisation.
+    pub seed: u64,
+    /// Add `peak_memory_bytes` (process VmHWM) and the network stages to `timings_ms`.
+    pub profile: bool,
+}
+
+/// Peak resident set size of this process (Linux `VmHWM`), bytes.
+pub fn peak_memory_bytes() -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let kib: u64 = status
+        .lines()
+        .find_map(|line| line.strip_prefix("VmHWM:"))?
+        .trim()
+        .trim_end_matches("kB")
+        .trim()
+        .parse()
+        .ok()?;
+    Some(kib * 1024)
+}
+
+/// Loads the model of `options` on `device`: weights from `weights_path`, or random weights
+/// (seeded) when `random_init` is set, with a warning.
+///
+/// # Errors
+/// A bad config or weights file, or neither weights nor `random_init`.
+pub fn load_model(options: &NetworkOptions, device: &Device) -> anyhow::Result<Se3et> {
+    let config = Se3etConfig::from_file(&options.config_path)?;
+    match (&options.weights_path, options.random_init) {
+        (Some(_), true) => {
+            anyhow::bail!("give either --weights or --random-init, not both")
+        }
+        (Some(path), false) => Se3et::load(&config, path, device)
+            .with_context(|| format!("loading weights {}", path.display())),
+        (None, true) => {
+            tracing::warn!(
+                seed = options.seed,
+                "SE3ET runs with RANDOM weights (--random-init): the estimate is meaningless"
+            );
+            device.seed(options.seed);
+            Ok(Se3et::init(&config, device)?)
+        }
+        (None, false) => anyhow::bail!(
+            "the se3et method needs --weights FILE (or --random-init for smoke tests); no trained \
+             weights are published by the official repository"
+        ),
+    }
+}
+
+/// The clouds' points voxelised at the model's input voxel size (the network expects inputs
+/// at `backbone.init_voxel_size`; already voxelised clouds are kept nearly unchanged).
+fn network_input(
+    cloud: &PointCloud,
+    voxel_size_m: f32,
+    what: &str,
+) -> anyhow::Result<Vec<[f32; 3]>> {
+    voxel_subsample_points(&cloud.points, voxel_size_m, VoxelMode::NearestToCentroid)
+        .with_context(|| format!("voxelising the {what} cloud"))
+}
+
+/// Share of `src` points with a `ref_` point within `radius_m` under `ref_from_src`, and the RMSE
+/// of those distances.
+fn fitness(
+    ref_points: &[[f32; 3]],
+    src_points: &[[f32; 3]],
+    ref_from_src: &nalgebra::Isometry3<f64>,
+    radius_m: f32,
+) -> anyhow::Result<(f64, f64)> {
+    let tree = KdTree::new(ref_points)?;
+    let aligned = se3et_geometry::se3::transform_points(ref_from_src, src_points);
+    let mut sum_sq = 0.0f64;
+    let mut count = 0usize;
+    for p in &aligned {
+        if let Some(n) = tree.nearest(p) {
+            let d = f64::from(n.distance_sq).sqrt();
+            if d < f64::from(radius_m) {
+                sum_sq += d * d;
+                count += 1;
+            }
+        }
+    }
+    let fit = count as f64 / aligned.len().max(1) as f64;
+    let rmse = if count > 0 {
+        (sum_sq / count as f64).sqrt()
+    } else {
+        0.0
+    };
+    Ok((fit, rmse))
+}
+
+/// Registers `src` onto `ref_` with the SE3ET network (reference §5: LGR or RANSAC as the config
+/// says).
+///
+/// # Errors
+/// Unreadable config or weights, a config/weights mismatch, clouds too small for the pyramid,
+/// or no correspondence surviving fine matching.
+pub fn register_se3et(
+    ref_: &PointCloud,
+    src: &PointCloud,
+    options: &NetworkOptions,
+) -> anyhow::Result<RegistrationResult> {
+    let total = Instant::now();
+    let device = se3et_model::default_device();
+    let start = Instant::now();
+    let model = load_model(options, &device)?;
+    let load_ms = start.elapsed().as_secs_f64() * 1e3;
+    let config = model.config().clone();
+    let voxel = config.backbone.init_voxel_size as f32;
+    let ref_points = network_input(ref_, voxel, "ref")?;
+    let src_points = network_input(src, voxel, "src")?;
+    let output = model
+        .forward(
+            Se3etInput::Clouds {
+                ref_points: ref_points.clone(),
+                src_points: src_points.clone(),
+            },
+            &device,
+        )
+        .context("SE3ET forward")?;
+
+    let correspondences = &output.correspondences;
+    let radius = config.fine_matching.acceptance_radius;
+    let num_correspondences = correspondences.scores.len();
+    let num_inliers = correspondences
+        .ref_points
+        .iter()
+        .zip(&correspondences.src_points)
+        .filter(|(r, s)| {
+            let a = se3et_geometry::se3::transform_point(&output.ref_from_src, s);
+            se3et_cloud::neighbors::squared_distance(r, &a) < radius * radius
+        })
+        .count();
+    let inlier_ratio = num_inliers as f64 / num_correspondences.max(1) as f64;
+    let (fit, inlier_rmse_m) = fitness(&ref_points, &src_points, &output.ref_from_src, radius)?;
+
+    let mut warnings = Vec::new();
+    if options.random_init {
+        warnings.push(format!(
+            "random weights (--random-init, seed {}): the estimate is meaningless",
+            options.seed
+        ));
+    }
+    if correspondences.used_fallback {
+        warnings.push(
+            "no patch pair had 3 fine correspondences: LGR started from a fit on all of them"
+                .into(),
+        );
+    }
+    if num_inliers < 3 {
+        warnings.push(format!(
+            "only {num_inliers} correspondences agree with the estimate"
+        ));
+    }
+
+    let mut timings_ms = std::collections::BTreeMap::new();
+    timings_ms.insert("load".to_string(), load_ms);
+    if options.profile {
+        for stage in ["pyramid", "backbone", "transformer", "matching", "pose"] {
+            if let Some(&ms) = output.timings_ms.get(stage) {
+                timings_ms.insert(stage.to_string(), ms);
+            }
+        }
+        if let Some(bytes) = peak_memory_bytes() {
+            // Not a time: the process's peak resident memory, in bytes.
+            timings_ms.insert("peak_memory_bytes".to_string(), bytes as f64);
+        }
+    } else if let Some(&ms) = output.timings_ms.get("total") {
+        timings_ms.insert("network".to_string(), ms);
+    }
+    timings_ms.insert("total".to_string(), total.elapsed().as_secs_f64() * 1e3);
+
+    Ok(RegistrationResult {
+        ref_from_src: output.ref_from_src,
+        method: "se3et".to_string(),
+        num_correspondences,
+        inlier_ratio,
+        timings_ms,
+        reliable: !options.random_init && num_inliers >= 3 && !correspondences.used_fallback,
+        warnings,
+        fitness: fit,
+        inlier_rmse_m,
+        correspondences: Some(CorrespondencePoints {
+            ref_points: correspondences.ref_points.clone(),
+            src_points: correspondences.src_points.clone(),
+        }),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn demo_crop(name: &str, count: usize) -> PointCloud {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../data/demo")
+            .join(name);
+        let mut cloud = se3et_cloud::io::read(&path).unwrap();
+        let centre = cloud.points[0];
+        let d2 = |p: &[f32; 3]| (0..3).map(|i| (p[i] - centre[i]).powi(2)).sum::<f32>();
+        cloud.points.sort_by(|a, b| d2(a).total_cmp(&d2(b)));
+        cloud.points.truncate(count);
+        PointCloud::from_points(cloud.points)
+    }
+
+    fn tiny_options() -> NetworkOptions {
+        NetworkOptions {
+            config_path: std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("../../configs/tiny.toml"),
+            weights_path: None,
+            random_init: true,
+            seed: 5,
+            profile: true,
+        }
+    }
+
+    #[test]
+    fn register_se3et_with_random_weights_warns_and_profiles_every_stage() {
+        let ref_ = demo_crop("ref.npy", 1500);
+        let src = demo_crop("src.npy", 1500);
+        let result = register_se3et(&ref_, &src, &tiny_options()).unwrap();
+        assert_eq!(result.method, "se3et");
+        assert!(!result.reliable);
+        assert!(result.warnings.iter().any(|w| w.contains("random weights")));
+        for key in [
+            "backbone",
+            "transformer",
+            "matching",
+            "pose",
+            "peak_memory_bytes",
+            "total",
+        ] {
+            assert!(
+                result.timings_ms.contains_key(key),
+                "{key}: {:?}",
+                result.timings_ms
+            );
+        }
+        assert!(result.num_correspondences > 0);
+        assert!((0.0..=1.0).contains(&result.inlier_ratio));
+        // Same seed, same weights, same answer.
+        let again = register_se3et(&ref_, &src, &tiny_options()).unwrap();
+        assert_eq!(again.ref_from_src, result.ref_from_src);
+    }
+
+    #[test]
+    fn register_se3et_refuses_to_run_without_weights_or_random_init() {
+        let cloud = demo_crop("ref.npy", 500);
+        let options = NetworkOptions {
+            random_init: false,
+            ..tiny_options()
+        };
+        let message = register_se3et(&cloud, &cloud, &options)
+            .unwrap_err()
+            .to_string();
+        assert!(message.contains("--weights"), "{message}");
+        let missing = NetworkOptions {
+            config_path: "/nonexistent/model.toml".into(),
+            ..tiny_options()
+        };
+        assert!(register_se3et(&cloud, &cloud, &missing).is_err());
+    }
+}

@@ -1,0 +1,284 @@
+//! The `se3et register` and `se3et eval` commands on the demo pair (data/demo).
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn workspace() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+fn demo(name: &str) -> PathBuf {
+    workspace().join("data/demo").join(name)
+}
+
+fn se3et(args: &[&str]) -> (bool, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_se3et"))
+        .args(args)
+        .output()
+        .expect("run se3et");
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+fn rre_of(stdout: &str) -> f64 {
+    let line = stdout
+        .lines()
+        .find(|l| l.contains("RRE"))
+        .expect("an RRE line");
+    line.split("RRE ")
+        .nth(1)
+        .unwrap()
+        .split(' ')
+        .next()
+        .unwrap()
+        .parse()
+        .unwrap()
+}
+
+#[test]
+fn register_prints_the_pose_writes_json_and_the_aligned_cloud_and_scores_against_gt() {
+    let dir = tempfile::tempdir().unwrap();
+    let json = dir.path().join("result.json");
+    let aligned = dir.path().join("aligned.ply");
+    let (ok, stdout, stderr) = se3et(&[
+        "register",
+        demo("ref.npy").to_str().unwrap(),
+        demo("src.npy").to_str().unwrap(),
+        "--gt",
+        demo("ref_from_src.txt").to_str().unwrap(),
+        "--json",
+        json.to_str().unwrap(),
+        "--output-aligned",
+        aligned.to_str().unwrap(),
+    ]);
+    assert!(ok, "{stderr}");
+    let matrix_rows: Vec<Vec<f64>> = stdout
+        .lines()
+        .skip(1)
+        .take(4)
+        .map(|l| l.split_whitespace().map(|t| t.parse().unwrap()).collect())
+        .collect();
+    assert_eq!(matrix_rows[3], vec![0.0, 0.0, 0.0, 1.0]);
+    assert!(rre_of(&stdout) < 3.0, "{stdout}");
+
+    let value: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let rows = value["ref_from_src"].as_array().unwrap();
+    assert_eq!(rows.len(), 4);
+    for (printed, written) in matrix_rows.iter().zip(rows) {
+        for (p, w) in printed.iter().zip(written.as_array().unwrap()) {
+            assert!((p - w.as_f64().unwrap()).abs() < 1e-8);
+        }
+    }
+    assert_eq!(value["method"], "fpfh");
+    assert!(value["num_correspondences"].as_u64().unwrap() > 100);
+    assert!(value["inlier_ratio"].as_f64().unwrap() > 0.0);
+    assert!(value["timings_ms"]["total"].as_f64().unwrap() > 0.0);
+    assert!(value["rre_deg"].as_f64().unwrap() < 3.0);
+
+    // The aligned src lies on the ref: its points are the src's moved by the printed pose.
+    let src = se3et::cloud::io::read(demo("src.npy")).unwrap();
+    let moved = se3et::cloud::io::read(&aligned).unwrap();
+    assert_eq!(moved.len(), src.len());
+    let p = src.points[0].map(f64::from);
+    let expect: Vec<f64> = (0..3)
+        .map(|i| (0..3).map(|j| matrix_rows[i][j] * p[j]).sum::<f64>() + matrix_rows[i][3])
+        .collect();
+    for (got, want) in moved.points[0].iter().zip(&expect) {
+        assert!((f64::from(*got) - want).abs() < 1e-4);
+    }
+}
+
+#[test]
+fn register_reports_incomplete_network_options_missing_files_and_bad_ground_truth() {
+    let (ref_, src) = (demo("ref.npy"), demo("src.npy"));
+    let (ok, _, stderr) = se3et(&[
+        "register",
+        ref_.to_str().unwrap(),
+        src.to_str().unwrap(),
+        "--method",
+        "se3et",
+    ]);
+    let expected = if cfg!(feature = "network") {
+        "--method se3et needs --config FILE"
+    } else {
+        "no network"
+    };
+    assert!(!ok && stderr.contains(expected), "{stderr}");
+    if cfg!(feature = "network") {
+        // No trained weights ship: the network refuses to run unless random weights are explicit.
+        let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/tiny.toml");
+        let (ok, _, stderr) = se3et(&[
+            "register",
+            ref_.to_str().unwrap(),
+            src.to_str().unwrap(),
+            "--method",
+            "se3et",
+            "--config",
+            config.to_str().unwrap(),
+        ]);
+        assert!(!ok && stderr.contains("--random-init"), "{stderr}");
+    }
+    let (ok, _, stderr) = se3et(&["register", ref_.to_str().unwrap(), "/nonexistent/cloud.npy"]);
+    assert!(!ok && stderr.contains("/nonexistent/cloud.npy"), "{stderr}");
+    let dir = tempfile::tempdir().unwrap();
+    let bad_gt = dir.path().join("gt.txt");
+    std::fs::write(&bad_gt, "1 0 0\n0 1 0\n").unwrap();
+    let (ok, _, stderr) = se3et(&[
+        "register",
+        ref_.to_str().unwrap(),
+        src.to_str().unwrap(),
+        "--gt",
+        bad_gt.to_str().unwrap(),
+    ]);
+    assert!(!ok && stderr.contains("expected 16 numbers"), "{stderr}");
+}
+
+#[test]
+fn eval_runs_a_pair_csv_with_rotations_skips_absent_fragments_and_writes_tables() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene = dir.path().join("fragments/demo-scene");
+    std::fs::create_dir_all(&scene).unwrap();
+    std::fs::copy(demo("ref.npy"), scene.join("cloud_bin_0.npy")).unwrap();
+    std::fs::copy(demo("src.npy"), scene.join("cloud_bin_6.npy")).unwrap();
+    let gt: Vec<String> = std::fs::read_to_string(demo("ref_from_src.txt"))
+        .unwrap()
+        .split_whitespace()
+        .map(str::to_string)
+        .collect();
+    let header = (0..16)
+        .map(|k| format!("t{}{}", k / 4, k % 4))
+        .collect::<Vec<_>>()
+        .join(",");
+    let csv = format!(
+        "scene,ref_id,src_id,benchmark,{header}\ndemo-scene,0,6,3DMatch,{g}\ndemo-scene,0,9,3DMatch,{g}\n",
+        g = gt.join(",")
+    );
+    let pairs = dir.path().join("pairs.csv");
+    std::fs::write(&pairs, csv).unwrap();
+    let out = dir.path().join("out");
+    let (ok, stdout, stderr) = se3et(&[
+        "eval",
+        "--pairs",
+        pairs.to_str().unwrap(),
+        "--fragments",
+        dir.path().join("fragments").to_str().unwrap(),
+        "--rotations",
+        "1",
+        "--output",
+        out.to_str().unwrap(),
+    ]);
+    assert!(ok, "{stderr}");
+    assert!(stderr.contains("1 skipped"), "{stderr}");
+    assert!(
+        stdout.contains("| 3DMatch / demo-scene | 1 | 2/2 |"),
+        "{stdout}"
+    );
+    let trials: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("pairs.json")).unwrap()).unwrap();
+    let trials = trials.as_array().unwrap();
+    assert_eq!(trials.len(), 2);
+    // Trial 1 rotated the src: its ground truth differs from the file's by that rotation.
+    assert_eq!(
+        trials[0]["src_rotation"],
+        serde_json::json!([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    );
+    assert_ne!(trials[1]["src_rotation"], trials[0]["src_rotation"]);
+    for t in trials {
+        assert_eq!(t["success"], true, "{t}");
+    }
+    assert!(out.join("results.md").is_file() && out.join("pairs.csv").is_file());
+
+    // The same command again gives the same rotations (seeded per pair and trial).
+    let out2 = dir.path().join("out2");
+    let (ok, _, stderr) = se3et(&[
+        "eval",
+        "--pairs",
+        pairs.to_str().unwrap(),
+        "--fragments",
+        dir.path().join("fragments").to_str().unwrap(),
+        "--rotations",
+        "1",
+        "--output",
+        out2.to_str().unwrap(),
+    ]);
+    assert!(ok, "{stderr}");
+    let again: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out2.join("pairs.json")).unwrap()).unwrap();
+    assert_eq!(again[1]["src_rotation"], trials[1]["src_rotation"]);
+    assert_eq!(again[1]["est_ref_from_src"], trials[1]["est_ref_from_src"]);
+}
+
+#[test]
+fn the_facade_registers_with_fpfh_and_reports_the_network_method_as_unavailable() {
+    let ref_ = se3et::cloud::io::read(demo("ref.npy")).unwrap();
+    let src = se3et::cloud::io::read(demo("src.npy")).unwrap();
+    let options = se3et::RegisterOptions::default();
+    let result = se3et::register(&ref_, &src, &options).unwrap();
+    let gt = std::fs::read_to_string(demo("ref_from_src.txt")).unwrap();
+    let gt: Vec<f64> = gt.split_whitespace().map(|t| t.parse().unwrap()).collect();
+    let gt = se3et::geometry::se3::isometry_from_matrix(&nalgebra::Matrix4::from_row_slice(&gt))
+        .unwrap();
+    assert!(se3et::registration::metrics::rre_deg(&result.ref_from_src, &gt) < 3.0);
+    let network = se3et::RegisterOptions {
+        method: se3et::Method::Se3et,
+        ..options
+    };
+    assert!(matches!(
+        se3et::register(&ref_, &src, &network),
+        Err(se3et::Error::MethodUnavailable {
+            method: "se3et",
+            ..
+        })
+    ));
+}
+
+#[cfg(feature = "network")]
+#[test]
+fn register_with_the_network_and_random_weights_says_so_and_writes_the_profile() {
+    let dir = tempfile::tempdir().unwrap();
+    let json_path = dir.path().join("result.json");
+    let config = workspace().join("configs/tiny.toml");
+    let (ok, stdout, stderr) = se3et(&[
+        "register",
+        demo("ref.npy").to_str().unwrap(),
+        demo("src.npy").to_str().unwrap(),
+        "--method",
+        "se3et",
+        "--config",
+        config.to_str().unwrap(),
+        "--random-init",
+        "--seed",
+        "3",
+        "--profile",
+        "--json",
+        json_path.to_str().unwrap(),
+    ]);
+    assert!(ok, "{stderr}");
+    assert!(
+        stdout.contains("[UNRELIABLE]") && stdout.contains("random weights"),
+        "{stdout}"
+    );
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json_path).unwrap()).unwrap();
+    assert_eq!(json["method"], "se3et");
+    assert_eq!(json["ref_from_src"].as_array().unwrap().len(), 4);
+    assert!(json["num_correspondences"].as_u64().is_some());
+    let timings = json["timings_ms"].as_object().unwrap();
+    for key in [
+        "backbone",
+        "transformer",
+        "matching",
+        "pose",
+        "peak_memory_bytes",
+        "total",
+    ] {
+        assert!(
+            timings.contains_key(key),
+            "missing timings_ms.{key}: {timings:?}"
+        );
+    }
+}
