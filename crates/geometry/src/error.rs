@@ -65,14 +65,6 @@ pub enum GeometryError {
         /// The sequence given.
         seq: String,
     },
-    /// A numeric parameter outside its valid range (e.g. a negative or NaN epsilon).
-    #[error("invalid parameter {name} = {value}")]
-    InvalidParameter {
-        /// The parameter's name.
-        name: &'static str,
-        /// The value given.
-        value: f64,
-    },
     /// A set of rotations and anchors given to `RotationGroup::new` is not a finite rotation group acting on them.
     #[error("not a rotation group: {reason}")]
     NotAGroup {

@@ -2,7 +2,8 @@
 //!
 //! This is Kabsch's algorithm with the reflection fix `diag(1, 1, sign det)`, as in GeoTransformer's
 //! `WeightedProcrustes` used by SE3ET's local-to-global registration (reference §5). Unlike the reference, the
-//! weights are not thresholded or smoothed with an epsilon; degenerate inputs are reported as typed errors instead.
+//! weights are not thresholded or smoothed with an epsilon (se3et-model's `matching::procrustes` keeps that quirk for
+//! parity); degenerate inputs are reported as typed errors instead.
 
 use nalgebra::{Isometry3, Matrix3, Point3, SVD, Vector3};
 
@@ -39,41 +40,6 @@ pub fn weighted_procrustes(
     ref_: &[Point3<f64>],
     weights: Option<&[f64]>,
 ) -> Result<Isometry3<f64>, GeometryError> {
-    solve(src, ref_, weights, 0.0)
-}
-
-/// GeoTransformer's `WeightedProcrustes` as SE3ET's LGR calls it (reference §5): weights are divided by
-/// `sum w + eps` (not by `sum w`), so both centroids shrink towards the origin by `sum w / (sum w + eps)` and the
-/// answer deviates slightly from the exact minimiser. Use this (with `eps = 1e-5`) for parity with the official
-/// outputs, and [`weighted_procrustes`] otherwise.
-///
-/// # Shapes
-/// `src: [N]`, `ref_: [N]`, `weights: [N]`.
-///
-/// # Errors
-/// As [`weighted_procrustes`]; also [`GeometryError::InvalidParameter`] for a negative or non-finite `eps`.
-pub fn reference_weighted_procrustes(
-    src: &[Point3<f64>],
-    ref_: &[Point3<f64>],
-    weights: Option<&[f64]>,
-    eps: f64,
-) -> Result<Isometry3<f64>, GeometryError> {
-    if !(eps.is_finite() && eps >= 0.0) {
-        return Err(GeometryError::InvalidParameter {
-            name: "eps",
-            value: eps,
-        });
-    }
-    solve(src, ref_, weights, eps)
-}
-
-/// Validates the input and solves with centroids `sum w p / (sum w + eps)`.
-fn solve(
-    src: &[Point3<f64>],
-    ref_: &[Point3<f64>],
-    weights: Option<&[f64]>,
-    eps: f64,
-) -> Result<Isometry3<f64>, GeometryError> {
     let n = src.len();
     if ref_.len() != n {
         return Err(GeometryError::LengthMismatch {
@@ -93,9 +59,9 @@ fn solve(
     }
     check_finite_points(src, "src points")?;
     check_finite_points(ref_, "ref_ points")?;
-    let (weights, max_weight) = match weights {
+    let weights = match weights {
         Some(w) => normalised_weights(w)?,
-        None => (vec![1.0; n], 1.0),
+        None => vec![1.0; n],
     };
     let num_positive = weights.iter().filter(|&&w| w > 0.0).count();
     if num_positive < 3 {
@@ -113,13 +79,10 @@ fn solve(
             .map(|(p, &w)| p.coords * w)
             .sum::<Vector3<f64>>()
     };
-    let (src_sum, ref_sum) = (weighted_sum(src), weighted_sum(ref_));
-    check_not_coincident(src, &weights, total, &(src_sum / total), "source")?;
-    check_not_coincident(ref_, &weights, total, &(ref_sum / total), "reference")?;
-    // eps is relative to the caller's weights, which were divided by max_weight.
-    let denominator = total + eps / max_weight;
-    let src_centroid = src_sum / denominator;
-    let ref_centroid = ref_sum / denominator;
+    let src_centroid = weighted_sum(src) / total;
+    let ref_centroid = weighted_sum(ref_) / total;
+    check_not_coincident(src, &weights, total, &src_centroid, "source")?;
+    check_not_coincident(ref_, &weights, total, &ref_centroid, "reference")?;
 
     // H = sum_i w_i (src_i - c_src)(ref_i - c_ref)^T; then R = V diag(1, 1, d) U^T for H = U S V^T.
     let mut h = Matrix3::zeros();
@@ -185,9 +148,8 @@ fn check_finite_points(points: &[Point3<f64>], what: &'static str) -> Result<(),
     }
 }
 
-/// Validates the weights and divides them by their maximum (returned too), so that any positive scale works, even
-/// a subnormal one.
-fn normalised_weights(weights: &[f64]) -> Result<(Vec<f64>, f64), GeometryError> {
+/// Validates the weights and divides them by their maximum, so that any positive scale works, even a subnormal one.
+fn normalised_weights(weights: &[f64]) -> Result<Vec<f64>, GeometryError> {
     if let Some(index) = weights.iter().position(|w| !w.is_finite()) {
         return Err(GeometryError::NonFinite {
             what: "weights",
@@ -206,7 +168,7 @@ fn normalised_weights(weights: &[f64]) -> Result<(Vec<f64>, f64), GeometryError>
             total: weights.iter().sum(),
         });
     }
-    Ok((weights.iter().map(|w| w / max).collect(), max))
+    Ok(weights.iter().map(|w| w / max).collect())
 }
 
 fn check_not_coincident(
@@ -345,78 +307,6 @@ mod tests {
             let d = (matrix_from_isometry(&est) - matrix_from_isometry(&gt)).amax();
             prop_assert!(d < 1e-7, "max |T_est - T_gt| = {d:e}");
         }
-    }
-
-    /// A line-by-line transcription of GeoTransformer's `WeightedProcrustes.forward` (weight_thresh = 0), with the
-    /// SVD taken from nalgebra: the second answer for [`reference_weighted_procrustes`].
-    fn geotransformer_transcription(
-        src: &[Point3<f64>],
-        ref_: &[Point3<f64>],
-        w: &[f64],
-        eps: f64,
-    ) -> Isometry3<f64> {
-        let sum: f64 = w.iter().sum();
-        let wn: Vec<f64> = w.iter().map(|x| x / (sum + eps)).collect();
-        let mut src_c = Vector3::zeros();
-        let mut ref_c = Vector3::zeros();
-        for i in 0..src.len() {
-            src_c += src[i].coords * wn[i];
-            ref_c += ref_[i].coords * wn[i];
-        }
-        let mut h = Matrix3::zeros();
-        for i in 0..src.len() {
-            h += (src[i].coords - src_c) * ((ref_[i].coords - ref_c) * wn[i]).transpose();
-        }
-        let svd = h.svd(true, true);
-        let (u, v) = (svd.u.unwrap(), svd.v_t.unwrap().transpose());
-        let eye = Matrix3::from_diagonal(&Vector3::new(
-            1.0,
-            1.0,
-            (v * u.transpose()).determinant().signum(),
-        ));
-        let r = Rotation3::from_matrix_unchecked(v * eye * u.transpose());
-        isometry_from_rotation_translation(&r, &(ref_c - r * src_c))
-    }
-
-    #[test]
-    fn reference_weighted_procrustes_matches_the_geotransformer_formula() {
-        let mut rng = StdRng::seed_from_u64(21);
-        for n in [3, 5, 40] {
-            let src = random_points(&mut rng, n, 3.0);
-            let gt = random_motion(&mut rng);
-            let ref_: Vec<Point3<f64>> = src
-                .iter()
-                .map(|p| gt * p + random_points(&mut rng, 1, 0.05)[0].coords)
-                .collect();
-            // LGR-like scores in (0.05, 1], some small enough that eps matters.
-            let w: Vec<f64> = (0..n)
-                .map(|_| 0.05 + 0.95 * rng.random::<f64>().powi(4))
-                .collect();
-            let ours = reference_weighted_procrustes(&src, &ref_, Some(&w), 1e-5).unwrap();
-            let theirs = geotransformer_transcription(&src, &ref_, &w, 1e-5);
-            assert_near!(
-                matrix_from_isometry(&ours),
-                matrix_from_isometry(&theirs),
-                1e-12
-            );
-            // eps = 0 is the exact solver; eps = 1e-5 moves the answer measurably at this weight scale.
-            let exact = weighted_procrustes(&src, &ref_, Some(&w)).unwrap();
-            let eps0 = reference_weighted_procrustes(&src, &ref_, Some(&w), 0.0).unwrap();
-            assert_near!(
-                matrix_from_isometry(&eps0),
-                matrix_from_isometry(&exact),
-                1e-12
-            );
-            assert!(translation_error(&ours, &exact) > 1e-8);
-        }
-        let src = random_points(&mut rng, 5, 1.0);
-        assert_eq!(
-            reference_weighted_procrustes(&src, &src, None, -1e-5),
-            Err(GeometryError::InvalidParameter {
-                name: "eps",
-                value: -1e-5
-            })
-        );
     }
 
     #[test]

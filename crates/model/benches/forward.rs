@@ -13,32 +13,8 @@ use burn::tensor::Device;
 use se3et_model::config::Se3etConfig;
 use se3et_model::se3et::{Se3et, Se3etInput};
 
-fn demo_points(name: &str) -> Vec<[f32; 3]> {
-    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../data/demo")
-        .join(name);
-    se3et_cloud::io::read(&path).expect("demo cloud").points
-}
-
-/// Peak resident set size of this process since the last reset, MiB (`VmHWM`).
-fn peak_rss_mib() -> f64 {
-    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
-    status
-        .lines()
-        .find_map(|l| l.strip_prefix("VmHWM:"))
-        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok())
-        .map_or(f64::NAN, |kb| kb / 1024.0)
-}
-
-/// Resets `VmHWM` to the current RSS (Linux `clear_refs` 5), so each model reports its own peak.
-fn reset_peak_rss() {
-    let _ = std::fs::write("/proc/self/clear_refs", "5");
-}
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
-}
+mod common;
+use common::{demo_points, median, peak_rss_mib, reset_peak_rss};
 
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();

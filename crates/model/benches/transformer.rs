@@ -11,27 +11,10 @@ use std::time::Instant;
 use burn::prelude::*;
 use se3et_model::transformer::{TransformerConfig, TransformerInput};
 
+mod common;
+use common::{median, peak_rss_mib, reset_peak_rss};
+
 const RUNS: usize = 3;
-
-/// Peak resident set size of this process since the last reset, MiB (`VmHWM`).
-fn peak_rss_mib() -> f64 {
-    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
-    status
-        .lines()
-        .find_map(|l| l.strip_prefix("VmHWM:"))
-        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok())
-        .map_or(f64::NAN, |kb| kb / 1024.0)
-}
-
-/// Resets `VmHWM` to the current RSS (Linux `clear_refs` 5).
-fn reset_peak_rss() {
-    let _ = std::fs::write("/proc/self/clear_refs", "5");
-}
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
-}
 
 /// Deterministic values in [-1, 1) (SplitMix64).
 fn values(count: usize, seed: u64) -> Vec<f32> {

@@ -74,6 +74,21 @@ pub fn default_device() -> Device {
         .unwrap_or_else(Device::flex)
 }
 
+/// Peak resident set size of this process (Linux `VmHWM`), bytes; `None` where
+/// `/proc/self/status` is unreadable or lacks it.
+pub fn peak_memory_bytes() -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let kib: u64 = status
+        .lines()
+        .find_map(|line| line.strip_prefix("VmHWM:"))?
+        .trim()
+        .trim_end_matches("kB")
+        .trim()
+        .parse()
+        .ok()?;
+    Some(kib * 1024)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -19,7 +19,7 @@ use nalgebra::Isometry3;
 use se3et_cloud::pyramid::{Pyramid, build_pyramid};
 
 use crate::ModelError;
-use crate::backbone::{BackboneInput, BackboneOutput, E2pn, tables};
+use crate::backbone::{BackboneInput, BackboneOutput, E2pn};
 use crate::config::{PoseEstimator, Se3etConfig};
 use crate::matching::{
     CoarseMatches, FineMatches, LearnableLogOptimalTransport, NodePartition,
@@ -307,71 +307,7 @@ impl Se3et {
     /// (reference §3.2–3.3), then the transformer's (`div_term`, `anchors_wignerD`,
     /// `trace_idx_*`, ...).
     pub fn derived_tables(&self) -> Vec<DerivedTable> {
-        let backbone = &self.config.backbone;
-        let mut blocks: Vec<(String, f64)> = Vec::new();
-        for stage in 1..=backbone.num_stages {
-            let names: &[usize] = if stage == 1 { &[1, 2] } else { &[1, 2, 3] };
-            for &j in names {
-                // A strided block (X_1, X > 1) convolves at the finer stage's radius.
-                let radius_stage = if stage > 1 && j == 1 {
-                    stage - 2
-                } else {
-                    stage - 1
-                };
-                blocks.push((format!("encoder{stage}_{j}"), backbone.radius(radius_stage)));
-            }
-        }
-        let directions = tables::unit_kernel_points();
-        let sections = tables::sections();
-        let kidx = tables::kidx_rot();
-        let ridx = tables::ridx_rot();
-        let quotient: Vec<f32> = (0..4)
-            .flat_map(|q| {
-                let (s, c) = (q as f64 * std::f64::consts::FRAC_PI_2).sin_cos();
-                [c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0].map(|v| v as f32)
-            })
-            .collect();
-        let anchors: Vec<f32> = sections
-            .iter()
-            .flat_map(|m| (0..9).map(move |e| m[(e / 3, e % 3)] as f32))
-            .collect();
-        let kidx_rot: Vec<i64> = (0..15 * 36).map(|e| kidx[e / 36][e % 6] as i64).collect();
-        let ridx_rot: Vec<i64> = (0..15 * 36)
-            .map(|e| ridx[(e % 36) / 6][e % 6] as i64)
-            .collect();
-        let mut out = Vec::new();
-        for (block, radius) in blocks {
-            let prefix = format!("backbone.{block}.interso3.conv");
-            let kernel_points: Vec<f32> = directions
-                .iter()
-                .flat_map(|d| [d.x, d.y, d.z].map(|v| (v * 0.7 * radius) as f32))
-                .collect();
-            out.push(DerivedTable {
-                key: format!("{prefix}.kernel_points"),
-                shape: vec![15, 3],
-                values: DerivedValues::F32(kernel_points),
-            });
-            out.push(DerivedTable {
-                key: format!("{prefix}.quotient_anchors"),
-                shape: vec![4, 3, 3],
-                values: DerivedValues::F32(quotient.clone()),
-            });
-            out.push(DerivedTable {
-                key: format!("{prefix}.anchors"),
-                shape: vec![6, 3, 3],
-                values: DerivedValues::F32(anchors.clone()),
-            });
-            out.push(DerivedTable {
-                key: format!("{prefix}.kidx_rot"),
-                shape: vec![15, 6, 6],
-                values: DerivedValues::I64(kidx_rot.clone()),
-            });
-            out.push(DerivedTable {
-                key: format!("{prefix}.ridx_rot"),
-                shape: vec![15, 6, 6],
-                values: DerivedValues::I64(ridx_rot.clone()),
-            });
-        }
+        let mut out = self.backbone.derived_tables("backbone.");
         for table in self.transformer.frozen_tables() {
             let values = if table.key.contains("trace_idx_") {
                 DerivedValues::I64(table.values.iter().map(|&v| v as i64).collect())

@@ -4,7 +4,7 @@
 
 use burn::prelude::*;
 use burn::tensor::TensorData;
-use se3et_model::backbone::tables::{NUM_ANCHORS, kernel_points_f32, kidx_rot, ridx_rot};
+use se3et_model::backbone::tables::{NUM_ANCHORS, e2pn, kernel_points_f32};
 use se3et_model::backbone::{
     BackboneConfig, BackboneInput, ConvGeometry, KpConvInterSo3, NeighborIndices,
     ResnetBottleneckBlockEpn, SimpleBlockEpn, UnaryBlock, UnaryBlockEpn, WeightParametrization,
@@ -54,8 +54,18 @@ fn index_tables_and_kernel_points_match_the_official_buffers() {
     };
     let (kidx, _) = fx.i64_values("buffer.kidx_rot_table");
     let (ridx, _) = fx.i64_values("buffer.ridx_rot_table");
-    let ours_k: Vec<i64> = kidx_rot().iter().flatten().map(|&v| v as i64).collect();
-    let ours_r: Vec<i64> = ridx_rot().iter().flatten().map(|&v| v as i64).collect();
+    let ours_k: Vec<i64> = e2pn()
+        .kidx_rot
+        .iter()
+        .flatten()
+        .map(|&v| v as i64)
+        .collect();
+    let ours_r: Vec<i64> = e2pn()
+        .ridx_rot
+        .iter()
+        .flatten()
+        .map(|&v| v as i64)
+        .collect();
     assert_eq!(ours_k, kidx);
     assert_eq!(ours_r, ridx);
     let (kp, _) = fx.f32_values("param.kernel_points");

@@ -347,6 +347,16 @@ mod tests {
         best.0
     }
 
+    /// `[src, ref]` pairs that are each other's naive nearest neighbour, by source index.
+    fn naive_mutual_pairs(ref_feats: &[FpfhFeature], src_feats: &[FpfhFeature]) -> Vec<[usize; 2]> {
+        (0..src_feats.len())
+            .filter_map(|s| {
+                let r = naive_nearest(ref_feats, &src_feats[s]);
+                (naive_nearest(src_feats, &ref_feats[r]) == s).then_some([s, r])
+            })
+            .collect()
+    }
+
     #[test]
     fn kd_tree_and_brute_force_give_the_same_matches_in_every_mode() {
         let ref_feats = random_features(300, 1);
@@ -379,12 +389,7 @@ mod tests {
             ..MatchConfig::default()
         };
         let got = match_features(&ref_feats, &src_feats, &config).unwrap();
-        let expected: Vec<[usize; 2]> = (0..src_feats.len())
-            .filter_map(|s| {
-                let r = naive_nearest(&ref_feats, &src_feats[s]);
-                (naive_nearest(&src_feats, &ref_feats[r]) == s).then_some([s, r])
-            })
-            .collect();
+        let expected = naive_mutual_pairs(&ref_feats, &src_feats);
         assert_eq!(got.pairs, expected);
         assert!(!got.fell_back_to_one_way);
     }
@@ -401,12 +406,7 @@ mod tests {
             ..MatchConfig::default()
         };
         let got = match_features(&ref_feats, &src_feats, &config).unwrap();
-        let expected: Vec<[usize; 2]> = (0..src_feats.len())
-            .filter_map(|s| {
-                let r = naive_nearest(&ref_feats, &src_feats[s]);
-                (naive_nearest(&src_feats, &ref_feats[r]) == s).then_some([s, r])
-            })
-            .collect();
+        let expected = naive_mutual_pairs(&ref_feats, &src_feats);
         assert_eq!(got.pairs, expected);
         assert!(!expected.is_empty());
     }

@@ -66,6 +66,17 @@ pub enum Error {
 
 /// Registers `src` onto `ref_`: the result's `ref_from_src` maps src points into the ref frame.
 ///
+/// # Example
+/// ```
+/// use se3et::{register, RegisterOptions};
+///
+/// let ref_cloud = se3et::cloud::io::read("../../data/demo/ref.npy")?;
+/// let src_cloud = se3et::cloud::io::read("../../data/demo/src.npy")?;
+/// let result = register(&ref_cloud, &src_cloud, &RegisterOptions::default())?;
+/// assert!(result.reliable && result.num_correspondences > 0);
+/// # Ok::<(), Box<dyn std::error::Error>>(())
+/// ```
+///
 /// # Errors
 /// [`Error::Registration`] for bad clouds or a failing stage, [`Error::MethodUnavailable`] for
 /// `Method::Se3et` until the network method is wired.

@@ -10,6 +10,7 @@ use se3et_cloud::neighbors::KdTree;
 use se3et_cloud::voxel::{VoxelMode, voxel_subsample_points};
 use se3et_model::burn::tensor::Device;
 use se3et_model::config::Se3etConfig;
+pub use se3et_model::peak_memory_bytes;
 use se3et_model::se3et::{Se3et, Se3etInput};
 use se3et_registration::pipeline::{CorrespondencePoints, RegistrationResult};
 
@@ -26,20 +27,6 @@ pub struct NetworkOptions {
     pub seed: u64,
     /// Add `peak_memory_bytes` (process VmHWM) and the network stages to `timings_ms`.
     pub profile: bool,
-}
-
-/// Peak resident set size of this process (Linux `VmHWM`), bytes.
-pub fn peak_memory_bytes() -> Option<u64> {
-    let status = std::fs::read_to_string("/proc/self/status").ok()?;
-    let kib: u64 = status
-        .lines()
-        .find_map(|line| line.strip_prefix("VmHWM:"))?
-        .trim()
-        .trim_end_matches("kB")
-        .trim()
-        .parse()
-        .ok()?;
-    Some(kib * 1024)
 }
 
 /// Loads the model of `options` on `device`: weights from `weights_path`, or random weights

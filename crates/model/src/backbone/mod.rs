@@ -385,8 +385,8 @@ impl E2pn {
     pub fn derived_tables(&self, prefix: &str) -> Vec<crate::weights::DerivedTable> {
         use crate::weights::{DerivedTable, DerivedValues};
         use tables::{NUM_ANCHORS as A, NUM_KERNEL_POINTS as K};
-        let kidx = tables::kidx_rot();
-        let ridx = tables::ridx_rot();
+        let kidx = &tables::e2pn().kidx_rot;
+        let ridx = &tables::e2pn().ridx_rot;
         let kidx_full: Vec<i64> = (0..K * A * A)
             .map(|i| kidx[i / (A * A)][i % A] as i64)
             .collect();

@@ -30,7 +30,7 @@
 
 use std::sync::OnceLock;
 
-use nalgebra::{Matrix3, Rotation3, Vector3};
+use nalgebra::{Matrix3, Rotation3};
 use se3et_geometry::groups::MATCH_TOLERANCE;
 use se3et_geometry::groups::e2pn::{KERNEL_RADIUS_FRACTION, OctahedralE2pnTables};
 
@@ -49,21 +49,15 @@ pub fn e2pn() -> &'static OctahedralE2pnTables {
     TABLES.get_or_init(OctahedralE2pnTables::new)
 }
 
-/// Unit kernel directions: the 6 vertices, the 8 face normals, the centre (reference §3.2).
-///
-/// # Shapes
-/// Returns `[K = 15]`.
-pub fn unit_kernel_points() -> &'static [Vector3<f64>] {
-    &e2pn().kernel_directions
-}
-
-/// The kernel points of a convolution of radius `radius` (`0.7 · radius` times the directions),
-/// rounded to `f32` after the `f64` product.
+/// The kernel points of a convolution of radius `radius` (`0.7 · radius` times the unit kernel
+/// directions: the 6 vertices, the 8 face normals, the centre; reference §3.2), rounded to `f32`
+/// after the `f64` product.
 ///
 /// # Shapes
 /// Returns `[K = 15]`.
 pub fn kernel_points_f32(radius: f64) -> Vec<[f32; 3]> {
-    unit_kernel_points()
+    e2pn()
+        .kernel_directions
         .iter()
         .map(|u| {
             u.map(|c| (c * KERNEL_RADIUS_FRACTION * radius) as f32)
@@ -106,22 +100,6 @@ pub fn anchor_permutation(m: &Matrix3<f64>) -> [usize; NUM_ANCHORS] {
         .find_rotation(&Rotation3::from_matrix_unchecked(*m), MATCH_TOLERANCE)
         .expect("anchor_permutation takes an octahedral rotation");
     std::array::from_fn(|a| group.anchor_permutation(g)[a])
-}
-
-/// `kidx_rot[:, 0, :]`: `o(r, k) = orb(S_r^-1·k)`, indexed `[k][r]` (reference §3.3).
-///
-/// # Shapes
-/// Returns `[K = 15][R = 6]`.
-pub fn kidx_rot() -> &'static [[usize; NUM_ANCHORS]] {
-    &e2pn().kidx_rot
-}
-
-/// `ridx_rot[0]`: `beta(a, r) = S_r^-1·a`, indexed `[a][r]` (reference §3.3).
-///
-/// # Shapes
-/// Returns `[A = 6][R = 6]`.
-pub fn ridx_rot() -> &'static [[usize; NUM_ANCHORS]] {
-    &e2pn().ridx_rot
 }
 
 /// The weight row `w(r, k, a)` that kernel point k and input anchor a use for output anchor r,
@@ -170,6 +148,8 @@ impl WeightRows {
 
 #[cfg(test)]
 mod tests {
+    use nalgebra::Vector3;
+
     use super::*;
 
     /// Number of `(g, r, k, a)` where `w(g·r, g·k, g·a) != w(r, k, a)`, over all 24 rotations.

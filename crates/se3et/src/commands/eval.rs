@@ -56,7 +56,7 @@ pub struct Args {
     /// Benchmark directory holding `<scene>/gt.log` and `gt.info` (e.g. `.../gt_logs/3DMatch`).
     #[arg(long)]
     pub benchmark: Option<PathBuf>,
-    /// Fragments root: `<root>/<scene>/cloud_bin_<k>.{npy,ply,pcd}` (official: `data/3DMatch/data/test`).
+    /// Fragments root: `<root>/<scene>/cloud_bin_<k>.{npy,ply,pcd,pth}` (official: `data/3DMatch/data/test`).
     #[arg(long)]
     pub fragments: PathBuf,
     /// Benchmark label (default: the CSV's `benchmark` column, else the benchmark directory's name).

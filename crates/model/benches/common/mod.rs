@@ -1,0 +1,31 @@
+//! Setup shared by the model benches: the demo pair, peak-memory readings, medians.
+
+// Each bench compiles this module on its own and uses only part of it.
+#![allow(dead_code)]
+
+/// A cloud of the demo pair shipped in `data/demo` (`ref.npy` or `src.npy`).
+pub fn demo_points(name: &str) -> Vec<[f32; 3]> {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../data/demo")
+        .join(name);
+    se3et_cloud::io::read(&path).expect("demo cloud").points
+}
+
+/// Peak resident set size of this process since the last reset, MiB (`VmHWM`; NaN if unreadable).
+pub fn peak_rss_mib() -> f64 {
+    se3et_model::peak_memory_bytes().map_or(f64::NAN, |bytes| bytes as f64 / (1024.0 * 1024.0))
+}
+
+/// Resets `VmHWM` to the current RSS (Linux `clear_refs` 5), so each variant reports its own peak.
+pub fn reset_peak_rss() {
+    let _ = std::fs::write("/proc/self/clear_refs", "5");
+}
+
+/// The median of `v` (the upper one for an even count).
+///
+/// # Panics
+/// If `v` is empty.
+pub fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
