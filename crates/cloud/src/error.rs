@@ -6,7 +6,7 @@ use std::path::PathBuf;
 #[derive(Debug, thiserror::Error)]
 pub enum CloudError {
     /// An I/O error on a file.
-    #[error("{path}: {source}")]
+    #[error("{path}: file access failed")]
     Io {
         /// The file.
         path: PathBuf,

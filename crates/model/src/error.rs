@@ -19,7 +19,7 @@ pub enum ModelError {
     },
 
     /// A file could not be read or written.
-    #[error("{path}: {source}")]
+    #[error("{path}: file access failed")]
     Io {
         /// The file.
         path: PathBuf,

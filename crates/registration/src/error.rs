@@ -83,7 +83,7 @@ pub enum RegistrationError {
     #[error("point-to-plane ICP needs reference normals")]
     MissingNormals,
     /// A file could not be read.
-    #[error("cannot read {path}: {source}")]
+    #[error("cannot read {path}")]
     Io {
         /// The file.
         path: PathBuf,
