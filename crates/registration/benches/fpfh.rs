@@ -5,6 +5,10 @@
 //! (`benches/peers/open3d_fpfh.py bench`) runs when `SE3ET_OPEN3D_PYTHON` (default
 //! `/root/venv-o3d/bin/python`) exists; the summary lines give medians of 10 runs and ratios.
 
+mod common;
+
+use common::{demo_points, open3d_python, workspace_root};
+
 use std::hint::black_box;
 use std::path::Path;
 use std::time::Instant;
@@ -16,17 +20,6 @@ use se3et_registration::matching::{FeatureSearch, MatchConfig, match_features};
 use se3et_registration::normals::{NeighborSearch, NormalConfig, estimate_normals};
 
 const REPEATS: usize = 10;
-
-fn workspace_root() -> &'static Path {
-    Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../.."))
-}
-
-fn demo_points(name: &str) -> Vec<[f32; 3]> {
-    let path = workspace_root().join("data/demo").join(name);
-    se3et_cloud::io::read(&path)
-        .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
-        .points
-}
 
 fn normal_config() -> NormalConfig {
     NormalConfig {
@@ -91,11 +84,9 @@ fn median_ms(mut f: impl FnMut()) -> f64 {
 
 /// Times ours and the Open3D peer back to back and prints the ratios.
 fn compare_with_open3d() {
-    let python = std::env::var("SE3ET_OPEN3D_PYTHON").unwrap_or("/root/venv-o3d/bin/python".into());
-    if !Path::new(&python).exists() {
-        eprintln!("open3d peer skipped: {python} not found (set SE3ET_OPEN3D_PYTHON)");
+    let Some(python) = open3d_python() else {
         return;
-    }
+    };
     let points = demo_points("ref.npy");
     let mut normals = Vec::new();
     let ours_normals = median_ms(|| normals = estimate_normals(&points, &normal_config()).unwrap());

@@ -12,39 +12,21 @@
 //! `/root/venv-o3d/bin/python`), their ratio, success (RRE < 15°, RTE < 0.3 m against the GT)
 //! and the difference between the two results. `SE3ET_BENCH_SKIP_PEER=1` skips the peer.
 
+mod common;
+
+use common::{demo_gt, demo_points, median, open3d_python, workspace_root, write_npy};
+
 use std::hint::black_box;
-use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Instant;
 
 use criterion::Criterion;
 use nalgebra::{Isometry3, Matrix4, Translation3, UnitQuaternion, Vector3};
-use se3et_cloud::PointCloud;
 use se3et_registration::icp::{Icp, IcpConfig, IcpMethod, IcpResult};
 use se3et_registration::metrics::{rre_deg, rte_m};
 use se3et_registration::normals::{NeighborSearch, NormalConfig, estimate_normals};
 
 const REPEATS: usize = 10;
-
-fn workspace_root() -> &'static Path {
-    Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../.."))
-}
-
-fn demo_points(name: &str) -> Vec<[f32; 3]> {
-    se3et_cloud::io::read(workspace_root().join("data/demo").join(name))
-        .unwrap()
-        .points
-}
-
-fn demo_gt() -> Isometry3<f64> {
-    let text =
-        std::fs::read_to_string(workspace_root().join("data/demo/ref_from_src.txt")).unwrap();
-    let v: Vec<f64> = text
-        .split_whitespace()
-        .map(|t| t.parse().unwrap())
-        .collect();
-    se3et_geometry::se3::isometry_from_matrix(&Matrix4::from_row_slice(&v)).unwrap()
-}
 
 struct Input {
     src: Vec<[f32; 3]>,
@@ -96,11 +78,6 @@ fn run_ours(method: IcpMethod, input: &Input) -> IcpResult {
         .unwrap()
 }
 
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
-}
-
 fn main() {
     let input = build_input();
     let mut c = Criterion::default().configure_from_args();
@@ -121,24 +98,10 @@ fn main() {
     }
 }
 
-fn write_npy(path: &Path, points: &[[f32; 3]]) {
-    se3et_cloud::io::write(path, &PointCloud::from_points(points.to_vec()))
-        .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-}
-
 fn compare_with_open3d(input: &Input) {
-    if std::env::var_os("SE3ET_BENCH_SKIP_PEER").is_some() {
-        eprintln!("peer comparison skipped (SE3ET_BENCH_SKIP_PEER)");
+    let Some(python) = open3d_python() else {
         return;
-    }
-    let python = PathBuf::from(
-        std::env::var_os("SE3ET_OPEN3D_PYTHON")
-            .unwrap_or_else(|| "/root/venv-o3d/bin/python".into()),
-    );
-    if !python.exists() {
-        eprintln!("peer comparison skipped: {} not found", python.display());
-        return;
-    }
+    };
     let dir = std::env::temp_dir().join("se3et-bench-icp");
     std::fs::create_dir_all(&dir).unwrap();
     let paths = [

@@ -15,8 +15,12 @@
 //! minutes), median of 5 for (b). It prints times, ratios and success (RRE < 15°, RTE < 0.3 m).
 //! `SE3ET_BENCH_SKIP_PEER=1` skips the peer.
 
+mod common;
+
+use common::{demo_gt, demo_points, median, open3d_python, workspace_root, write_npy};
+
 use std::hint::black_box;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 use std::time::Instant;
 
@@ -24,7 +28,6 @@ use criterion::Criterion;
 use nalgebra::{Isometry3, Matrix4, Point3};
 use rand::rngs::StdRng;
 use rand::{RngExt, SeedableRng};
-use se3et_cloud::PointCloud;
 use se3et_registration::metrics::{rre_deg, rte_m};
 use se3et_registration::ransac::{CorrespondenceRansac, RansacConfig, RansacResult, RansacScoring};
 
@@ -33,20 +36,6 @@ const INLIER_RATIO: f64 = 0.3;
 const SEED: u64 = 2024;
 const REPEATS: usize = 5;
 
-fn workspace_root() -> &'static Path {
-    Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../.."))
-}
-
-fn demo_gt() -> Isometry3<f64> {
-    let text =
-        std::fs::read_to_string(workspace_root().join("data/demo/ref_from_src.txt")).unwrap();
-    let v: Vec<f64> = text
-        .split_whitespace()
-        .map(|t| t.parse().unwrap())
-        .collect();
-    se3et_geometry::se3::isometry_from_matrix(&Matrix4::from_row_slice(&v)).unwrap()
-}
-
 struct Input {
     src_corr: Vec<[f32; 3]>,
     ref_corr: Vec<[f32; 3]>,
@@ -54,9 +43,7 @@ struct Input {
 }
 
 fn build_input() -> Input {
-    let src = se3et_cloud::io::read(workspace_root().join("data/demo/src.npy"))
-        .unwrap()
-        .points;
+    let src = demo_points("src.npy");
     let gt = demo_gt();
     let mut rng = StdRng::seed_from_u64(SEED);
     let num_inliers = (NUM_CORRESPONDENCES as f64 * INLIER_RATIO) as usize;
@@ -104,11 +91,6 @@ fn nearest_neighbor(config: RansacConfig) -> RansacConfig {
         scoring: RansacScoring::NearestNeighbor,
         ..config
     }
-}
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
 }
 
 fn success(t: &Isometry3<f64>, gt: &Isometry3<f64>) -> bool {
@@ -189,24 +171,10 @@ fn run_peer(python: &Path, args: &[String]) -> Option<PeerResult> {
     })
 }
 
-fn write_npy(path: &Path, points: &[[f32; 3]]) {
-    se3et_cloud::io::write(path, &PointCloud::from_points(points.to_vec()))
-        .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-}
-
 fn compare_with_open3d(input: &Input) {
-    if std::env::var_os("SE3ET_BENCH_SKIP_PEER").is_some() {
-        eprintln!("peer comparison skipped (SE3ET_BENCH_SKIP_PEER)");
+    let Some(python) = open3d_python() else {
         return;
-    }
-    let python = PathBuf::from(
-        std::env::var_os("SE3ET_OPEN3D_PYTHON")
-            .unwrap_or_else(|| "/root/venv-o3d/bin/python".into()),
-    );
-    if !python.exists() {
-        eprintln!("peer comparison skipped: {} not found", python.display());
-        return;
-    }
+    };
     let dir = std::env::temp_dir().join("se3et-bench-ransac");
     std::fs::create_dir_all(&dir).unwrap();
     let (src_path, ref_path) = (dir.join("src_corr.npy"), dir.join("ref_corr.npy"));
