@@ -1,27 +1,10 @@
 //! The `se3et register` and `se3et eval` commands on the demo pair (data/demo).
 
-use std::path::{Path, PathBuf};
-use std::process::Command;
+mod common;
 
-fn workspace() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
+use std::path::Path;
 
-fn demo(name: &str) -> PathBuf {
-    workspace().join("data/demo").join(name)
-}
-
-fn se3et(args: &[&str]) -> (bool, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_se3et"))
-        .args(args)
-        .output()
-        .expect("run se3et");
-    (
-        out.status.success(),
-        String::from_utf8_lossy(&out.stdout).into_owned(),
-        String::from_utf8_lossy(&out.stderr).into_owned(),
-    )
-}
+use common::{demo, se3et, workspace};
 
 fn rre_of(stdout: &str) -> f64 {
     let line = stdout

@@ -1,19 +1,10 @@
 //! The `se3et synth` command: layout, determinism, and that `se3et eval` reads its output.
 
-use std::path::Path;
-use std::process::Command;
+mod common;
 
-fn se3et(args: &[&str]) -> (bool, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_se3et"))
-        .args(args)
-        .output()
-        .expect("run se3et");
-    (
-        out.status.success(),
-        String::from_utf8_lossy(&out.stdout).into_owned(),
-        String::from_utf8_lossy(&out.stderr).into_owned(),
-    )
-}
+use std::path::Path;
+
+use common::se3et;
 
 fn synth(out: &Path, seed: &str, extra: &[&str]) -> String {
     let mut args = vec![
