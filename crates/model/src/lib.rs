@@ -16,6 +16,7 @@
 pub mod backbone;
 pub mod config;
 pub mod error;
+pub mod host;
 pub mod matching;
 pub mod se3et;
 pub mod test_util;

@@ -360,6 +360,7 @@ fn small_config(blocks: Vec<BlockKind>, n_level_equiv: usize) -> TransformerConf
         n_level_equiv,
         attn_r_positive: PositiveMap::Square,
         angle_table_step: 1e-3,
+        distance_table_step: 5e-3,
     }
 }
 
@@ -480,6 +481,7 @@ fn geometric_embedding_is_invariant_under_the_octahedral_rotations() {
             reduction_a: AngleReduction::Max,
             n_level_equiv: 0,
             angle_table_step: 1e-3,
+            distance_table_step: 5e-3,
         }
         .init(tables.sections.clone(), &device()),
         100,
@@ -496,9 +498,9 @@ fn geometric_embedding_is_invariant_under_the_octahedral_rotations() {
 }
 
 #[test]
-fn interpolated_angle_embedding_matches_the_exact_one_within_float_noise() {
+fn interpolated_embedding_matches_the_exact_one_within_float_noise() {
     let tables = AnchorTables::octahedral();
-    let build = |step| {
+    let build = |(angle_step, distance_step), device: &Device| {
         deterministic(
             EmbeddingConfig {
                 hidden_dim: 64,
@@ -507,15 +509,30 @@ fn interpolated_angle_embedding_matches_the_exact_one_within_float_noise() {
                 angle_k: 3,
                 reduction_a: AngleReduction::Max,
                 n_level_equiv: 0,
-                angle_table_step: step,
+                angle_table_step: angle_step,
+                distance_table_step: distance_step,
             }
-            .init(tables.sections.clone(), &device()),
+            .init(tables.sections.clone(), device),
             110,
         )
     };
     let cloud = points(30, 111);
-    let exact = build(0.0).forward(&cloud).unwrap().embeddings;
-    let interpolated = build(1e-3).forward(&cloud).unwrap().embeddings;
-    let error = relative_error(&interpolated, &exact);
-    assert!(error <= 1e-6, "relative error {error:e}");
+    let steps = (1e-3, 5e-3);
+    let exact = build((0.0, 0.0), &device())
+        .forward(&cloud)
+        .unwrap()
+        .embeddings;
+    // On the plain CPU device the tables feed the fused kernel; with autodiff, composed ops.
+    let fused = build(steps, &device()).forward(&cloud).unwrap().embeddings;
+    let composed = build(steps, &device().autodiff())
+        .forward(&cloud)
+        .unwrap()
+        .embeddings;
+    let composed = Tensor::<3>::from_data(composed.into_data(), &device());
+    for (name, interpolated) in [("fused", &fused), ("composed", &composed)] {
+        let error = relative_error(interpolated, &exact);
+        assert!(error <= 1e-6, "{name}: relative error {error:e}");
+    }
+    let error = relative_error(&fused, &composed);
+    assert!(error <= 1e-6, "fused vs composed: relative error {error:e}");
 }

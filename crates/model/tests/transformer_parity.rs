@@ -261,7 +261,7 @@ fn check_embeddings(fx: &Fixture, actual: &Tensor<3>) {
 fn embedding_from_fixture(
     fx: &Fixture,
     n_level_equiv: usize,
-    angle_table_step: f64,
+    (angle_table_step, distance_table_step): (f64, f64),
 ) -> se3et_model::transformer::embedding::GeometricStructureEmbedding {
     let mut embedding = EmbeddingConfig {
         hidden_dim: 32,
@@ -271,6 +271,7 @@ fn embedding_from_fixture(
         reduction_a: AngleReduction::Max,
         n_level_equiv,
         angle_table_step,
+        distance_table_step,
     }
     .init(AnchorTables::octahedral().sections, &device());
     let report = fx.load_params(&mut embedding, "").unwrap();
@@ -329,9 +330,10 @@ fn geometric_embedding_matches_official_indices_and_embeddings() {
     let (a_expected, _) = fx.f32_values("buffer.a_indices");
     assert_close_slice(&a_idx, &a_expected, 1e-4, 1e-4, "a_indices");
 
-    // Exact (one projection per triplet, as officially) and interpolated angle embeddings.
-    for step in [0.0, 1e-3] {
-        let embedding = embedding_from_fixture(&fx, 0, step);
+    // Exact (one projection per pair and triplet, as officially; composed ops) and interpolated
+    // from the distance and angle tables (the fused kernel on this CPU device).
+    for steps in [(0.0, 0.0), (1e-3, 5e-3)] {
+        let embedding = embedding_from_fixture(&fx, 0, steps);
         let out = embedding.forward(&points).unwrap();
         assert!(out.equivariant.is_none());
         check_embeddings(&fx, &out.embeddings);
@@ -347,7 +349,7 @@ fn geometric_embedding_e_matches_official_equivariant_embedding() {
         return;
     };
     let points = fixture_points(&fx, "input.points");
-    let embedding = embedding_from_fixture(&fx, 2, 1e-3);
+    let embedding = embedding_from_fixture(&fx, 2, (1e-3, 5e-3));
     let out = embedding.forward(&points).unwrap();
     check_embeddings(&fx, &out.embeddings);
     let equivariant = out.equivariant.expect("n_level_equiv 2");
@@ -381,6 +383,7 @@ fn transformer_from_fixture(fx: &Fixture) -> GeometricTransformer {
         n_level_equiv: uint("n_level_equiv"),
         attn_r_positive: positive,
         angle_table_step: 1e-3,
+        distance_table_step: 5e-3,
     };
     let mut model = config.init(&device()).unwrap();
     let report = fx.load_params(&mut model, "").unwrap();

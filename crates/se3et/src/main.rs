@@ -4,6 +4,13 @@ use clap::{Parser, Subcommand};
 
 mod commands;
 
+/// jemalloc, configured in `.cargo/config.toml` to keep freed pages and use huge pages: the
+/// network allocates and frees 10–500 MB tensors per op, and re-faulting them under the system
+/// allocator doubled the forward time.
+#[cfg(not(target_env = "msvc"))]
+#[global_allocator]
+static GLOBAL: tikv_jemallocator::Jemalloc = tikv_jemallocator::Jemalloc;
+
 /// SE(3)-equivariant point cloud registration.
 #[derive(Parser)]
 #[command(name = "se3et", version, about)]

@@ -3,6 +3,11 @@
 // Each bench compiles this module on its own and uses only part of it.
 #![allow(dead_code)]
 
+/// The se3et binary's allocator, so that the benches measure what the CLI runs.
+#[cfg(not(target_env = "msvc"))]
+#[global_allocator]
+static GLOBAL: tikv_jemallocator::Jemalloc = tikv_jemallocator::Jemalloc;
+
 /// A cloud of the demo pair shipped in `data/demo` (`ref.npy` or `src.npy`).
 pub fn demo_points(name: &str) -> Vec<[f32; 3]> {
     let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))

@@ -37,18 +37,39 @@ impl GroupNormParams {
     }
 }
 
-/// Normalises `(M, C)` rows with statistics per channel group over all M rows.
+/// Normalises `(M, C)` rows with statistics per channel group over all M rows, then applies
+/// LeakyReLU(0.1) when `leaky`.
 ///
 /// # Shapes
 /// `x`: `(M, C)` -> `(M, C)`; `C` divisible by `num_groups`.
-fn group_norm_rows(x: Tensor<2>, params: &GroupNormParams, num_groups: usize) -> Tensor<2> {
+fn group_norm_rows(
+    x: Tensor<2>,
+    params: &GroupNormParams,
+    num_groups: usize,
+    leaky: bool,
+) -> Tensor<2> {
     let [m, c] = x.dims();
+    if crate::host::enabled(&x) {
+        let device = x.device();
+        use crate::host::{host_data, values, values_mut};
+        let mut data = host_data(x);
+        super::host::group_norm(
+            values_mut(&mut data),
+            values(&host_data(params.weight.val())),
+            values(&host_data(params.bias.val())),
+            num_groups,
+            GROUP_NORM_EPS,
+            leaky.then_some(LEAKY_RELU_SLOPE as f32),
+        );
+        return Tensor::from_data(data, &device);
+    }
     let grouped = x.reshape([m, num_groups, c / num_groups]);
     let mean = grouped.clone().mean_dim(2).mean_dim(0);
     let centred = grouped - mean;
     let var = centred.clone().square().mean_dim(2).mean_dim(0);
     let normalised = (centred / (var + GROUP_NORM_EPS).sqrt()).reshape([m, c]);
-    normalised * params.weight.val().reshape([1, c]) + params.bias.val().reshape([1, c])
+    let y = normalised * params.weight.val().reshape([1, c]) + params.bias.val().reshape([1, c]);
+    if leaky { leaky_relu(y) } else { y }
 }
 
 /// `GroupNormEPN`: GroupNorm of `(N, A, C)` features with statistics over `C/G` channels × all
@@ -83,16 +104,30 @@ impl GroupNormEpn {
     /// # Shapes
     /// `x`: `(N, A, C)` -> `(N, A, C)`.
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        let [n, a, c] = x.dims();
-        group_norm_rows(x.reshape([n * a, c]), &self.norm, self.num_groups).reshape([n, a, c])
+        self.forward_rows(x, false)
     }
 
-    /// Normalises invariant features (the kpconv `GroupNorm`, statistics over `C/G` × all points).
+    /// [`Self::forward`] followed by LeakyReLU(0.1), fused on the host path.
+    ///
+    /// # Shapes
+    /// `x`: `(N, A, C)` -> `(N, A, C)`.
+    pub fn forward_leaky(&self, x: Tensor<3>) -> Tensor<3> {
+        self.forward_rows(x, true)
+    }
+
+    fn forward_rows(&self, x: Tensor<3>, leaky: bool) -> Tensor<3> {
+        let [n, a, c] = x.dims();
+        group_norm_rows(x.reshape([n * a, c]), &self.norm, self.num_groups, leaky)
+            .reshape([n, a, c])
+    }
+
+    /// Normalises invariant features (the kpconv `GroupNorm`, statistics over `C/G` × all points),
+    /// then LeakyReLU(0.1) when `leaky`.
     ///
     /// # Shapes
     /// `x`: `(N, C)` -> `(N, C)`.
-    pub fn forward_invariant(&self, x: Tensor<2>) -> Tensor<2> {
-        group_norm_rows(x, &self.norm, self.num_groups)
+    pub fn forward_invariant(&self, x: Tensor<2>, leaky: bool) -> Tensor<2> {
+        group_norm_rows(x, &self.norm, self.num_groups, leaky)
     }
 }
 
@@ -126,8 +161,12 @@ impl UnaryBlockEpn {
     /// # Shapes
     /// `x`: `(N, A, Cin)` -> `(N, A, Cout)`.
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        let y = self.norm.forward(self.mlp.forward(x));
-        if self.no_relu { y } else { leaky_relu(y) }
+        let y = self.mlp.forward(x);
+        if self.no_relu {
+            self.norm.forward(y)
+        } else {
+            self.norm.forward_leaky(y)
+        }
     }
 }
 
@@ -164,7 +203,7 @@ impl SimpleBlockEpn {
     /// # Shapes
     /// `x`: `(S, 6, Cin)` -> `(P, 6, Cout)`.
     pub fn forward(&self, x: Tensor<3>, geometry: &ConvGeometry) -> Tensor<3> {
-        leaky_relu(self.norm.forward(self.interso3.forward(x, geometry)))
+        self.norm.forward_leaky(self.interso3.forward(x, geometry))
     }
 }
 
@@ -212,7 +251,7 @@ impl ResnetBottleneckBlockEpn {
     pub fn forward(&self, x: Tensor<3>, geometry: &ConvGeometry) -> Tensor<3> {
         let y = self.unary1.forward(x.clone());
         let y = self.interso3.forward(y, geometry);
-        let y = leaky_relu(self.norm.forward(y));
+        let y = self.norm.forward_leaky(y);
         let y = self.unary2.forward(y);
         let skip = if self.strided {
             max_pool(x, geometry)
@@ -223,6 +262,17 @@ impl ResnetBottleneckBlockEpn {
             Some(conv) => conv.forward(skip),
             None => skip,
         };
+        if crate::host::enabled(&y) {
+            use crate::host::{host_data, values, values_mut};
+            let device = y.device();
+            let mut data = host_data(y);
+            super::host::add_leaky(
+                values_mut(&mut data),
+                values(&host_data(shortcut)),
+                LEAKY_RELU_SLOPE as f32,
+            );
+            return Tensor::from_data(data, &device);
+        }
         leaky_relu(y + shortcut)
     }
 }
@@ -234,11 +284,20 @@ impl ResnetBottleneckBlockEpn {
 /// `x`: `(S, A, C)` -> `(P, A, C)`.
 pub fn max_pool(x: Tensor<3>, geometry: &ConvGeometry) -> Tensor<3> {
     let [s, a, c] = x.dims();
+    if crate::host::enabled(&x) {
+        let device = x.device();
+        let pooled = super::host::max_pool(
+            crate::host::values(&crate::host::host_data(x)),
+            a * c,
+            geometry,
+        );
+        return crate::host::from_host(pooled, [geometry.num_queries, a, c], &device);
+    }
     let n = geometry.num_neighbors;
     let x_pad = Tensor::cat(
         vec![
             x.reshape([s, a * c]),
-            Tensor::zeros([1, a * c], &geometry.indices.device()),
+            Tensor::zeros([1, a * c], geometry.device()),
         ],
         0,
     );
@@ -247,7 +306,7 @@ pub fn max_pool(x: Tensor<3>, geometry: &ConvGeometry) -> Tensor<3> {
     let mut start = 0;
     while start < geometry.num_queries {
         let end = (start + chunk).min(geometry.num_queries);
-        let idx = geometry.indices.clone().slice(start * n..end * n);
+        let idx = geometry.indices().slice(start * n..end * n);
         let gathered = x_pad
             .clone()
             .select(0, idx)
@@ -299,7 +358,7 @@ impl UnaryBlock {
     /// # Shapes
     /// `x`: `(N, Cin)` -> `(N, Cout)`.
     pub fn forward(&self, x: Tensor<2>) -> Tensor<2> {
-        leaky_relu(self.norm.forward_invariant(self.mlp.forward(x)))
+        self.norm.forward_invariant(self.mlp.forward(x), true)
     }
 }
 

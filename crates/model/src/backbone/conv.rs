@@ -5,8 +5,9 @@ use burn::prelude::*;
 use burn::tensor::{Distribution, Int, TensorData};
 use serde::{Deserialize, Serialize};
 
-use super::blocks::{GroupNormEpn, leaky_relu};
+use super::blocks::GroupNormEpn;
 use super::geometry::ConvGeometry;
+use super::host;
 use super::tables::{
     NUM_ANCHORS, NUM_JOINT_ORBITS, NUM_KERNEL_ORBITS, NUM_KERNEL_POINTS, WeightRows,
 };
@@ -14,6 +15,9 @@ use super::tables::{
 /// Largest number of floats of the gathered neighbour features held at once; the queries are
 /// processed in chunks of this size so memory stays bounded on large clouds.
 pub(crate) const CHUNK_FLOATS: usize = 1 << 23;
+/// Floats of the weight-row sums per chunk on the fused path (4 MiB, so that they are still in
+/// cache when the GEMM reads them).
+const FUSED_CHUNK_FLOATS: usize = 1 << 23;
 
 /// How the convolution weight is parametrised (reference §3.4; derivation in `tables`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -69,7 +73,8 @@ impl KpConvInterSo3Config {
 }
 
 /// `KPConvInterSO3`: influence-weighted neighbour gather, then one GEMM per chunk of queries
-/// against the expanded weight `W_g[k, a, r] = W[w(r, k, a)]`, gathered once per forward.
+/// against the expanded weight `W_g[k, a, r] = W[w(r, k, a)]`, gathered once per forward; on the
+/// fused CPU path ([`crate::host`]) against the parameter itself, after the weight-row sums.
 #[derive(Module, Debug)]
 pub struct KpConvInterSo3 {
     /// The weight: `(6, 6, Cin, Cout)` (`Reference`) or `(27, 1, Cin, Cout)` (`Equivariant`).
@@ -151,6 +156,9 @@ impl KpConvInterSo3 {
             [geometry.num_support, NUM_ANCHORS, self.in_dim()],
             "conv input shape"
         );
+        if crate::host::enabled(&x) {
+            return self.forward_fused(x, geometry);
+        }
         let device = x.device();
         let cout = self.out_dim();
         let n = geometry.num_neighbors;
@@ -169,9 +177,9 @@ impl KpConvInterSo3 {
         while start < geometry.num_queries {
             let end = (start + chunk).min(geometry.num_queries);
             let pc = end - start;
-            let idx = geometry.indices.clone().slice(start * n..end * n);
+            let idx = geometry.indices().slice(start * n..end * n);
             let gathered = x_pad.clone().select(0, idx).reshape([pc, n, a * cin]);
-            let h_t = geometry.influence_t.clone().slice(start..end);
+            let h_t = geometry.influence_t().slice(start..end);
             // (P, 15, n) x (P, n, 6 Cin) -> F[p, (k, a, c)].
             let f = h_t
                 .matmul(gathered)
@@ -179,6 +187,37 @@ impl KpConvInterSo3 {
             outputs.push(f.matmul(weight.clone()).reshape([pc, a, cout]));
             start = end;
         }
+        Tensor::cat(outputs, 0)
+    }
+
+    /// The fused-kernel path of [`Self::forward`] (see [`crate::host`]): per chunk of queries,
+    /// the weight-row sums `G` of the gathered features ([`host::orbit_sums`]), then one GEMM
+    /// `(P · 6, rows · Cin) × (rows · Cin, Cout)` against the parameter itself; the depth is
+    /// 27 · Cin (36 · Cin for `Reference`) instead of 90 · Cin.
+    ///
+    /// # Shapes
+    /// As [`Self::forward`].
+    fn forward_fused(&self, x: Tensor<3>, geometry: &ConvGeometry) -> Tensor<3> {
+        let device = x.device();
+        let (cin, cout, rows) = (self.in_dim(), self.out_dim(), self.weight_rows.num_rows);
+        let weight = self.weights.val().reshape([rows * cin, cout]);
+        let x = crate::host::host_data(x);
+        let x = crate::host::values(&x);
+        let chunk = (FUSED_CHUNK_FLOATS / (NUM_ANCHORS * rows * cin)).max(1);
+        let outputs = (0..geometry.num_queries)
+            .step_by(chunk)
+            .map(|start| {
+                let end = (start + chunk).min(geometry.num_queries);
+                let sums = host::orbit_sums(x, cin, geometry, &self.weight_rows, start..end);
+                let sums = crate::host::from_host(
+                    sums,
+                    [(end - start) * NUM_ANCHORS, rows * cin],
+                    &device,
+                );
+                sums.matmul(weight.clone())
+                    .reshape([end - start, NUM_ANCHORS, cout])
+            })
+            .collect();
         Tensor::cat(outputs, 0)
     }
 }
@@ -217,6 +256,6 @@ impl KpConvInterSo3Block {
     /// # Shapes
     /// `x`: `(S, 6, Cin)` -> `(P, 6, Cout)`.
     pub fn forward(&self, x: Tensor<3>, geometry: &ConvGeometry) -> Tensor<3> {
-        leaky_relu(self.norm.forward(self.conv.forward(x, geometry)))
+        self.norm.forward_leaky(self.conv.forward(x, geometry))
     }
 }

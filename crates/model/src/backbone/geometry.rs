@@ -1,6 +1,8 @@
 //! The fixed (gradient-free) geometry of one convolution call: neighbour indices and kernel-point
 //! influences, computed in plain Rust with rayon and uploaded once (reference §3.2, §3.4).
 
+use std::sync::OnceLock;
+
 use burn::prelude::*;
 use burn::tensor::{Int, TensorData};
 use rayon::prelude::*;
@@ -69,11 +71,12 @@ impl NeighborIndices {
     }
 }
 
-/// Neighbour indices and kernel influences of one convolution call.
+/// Neighbour indices and kernel influences of one convolution call, kept on the host (the
+/// fused kernels read them there) and uploaded as tensors once, on first use by the composed path.
 ///
 /// # Shapes
-/// - `indices`: `(P * n)` flat support indices, sentinel `S` for padding;
-/// - `influence_t`: `(P, 15, n)`, `h[p, j, k]` transposed.
+/// - `neighbors`: `(P * n)` flat support indices, sentinel `S` for padding;
+/// - `influence`: `(P, 15, n)` row-major, `h[p, j, k]` transposed.
 #[derive(Debug, Clone)]
 pub struct ConvGeometry {
     /// Number of query points `P`.
@@ -83,9 +86,11 @@ pub struct ConvGeometry {
     /// Number of support points `S` (the sentinel value).
     pub num_support: usize,
     /// Flat neighbour indices into the zero-padded support features.
-    pub indices: Tensor<1, Int>,
-    /// Transposed influences `h[p, k, j]`.
-    pub influence_t: Tensor<3>,
+    pub neighbors: Vec<usize>,
+    /// Transposed influences `h[p, k, j]`, row-major.
+    pub influence: Vec<f32>,
+    device: Device,
+    tensors: OnceLock<(Tensor<1, Int>, Tensor<3>)>,
 }
 
 impl ConvGeometry {
@@ -143,16 +148,54 @@ impl ConvGeometry {
                     }
                 }
             });
-        let indices: Vec<i64> = neighbors.indices.iter().map(|&i| i as i64).collect();
         Ok(Self {
             num_queries: query_points.len(),
             num_neighbors: n,
             num_support: support_points.len(),
-            indices: Tensor::from_data(TensorData::new(indices, [neighbors.indices.len()]), device),
-            influence_t: Tensor::from_data(
-                TensorData::new(influence, [query_points.len(), NUM_KERNEL_POINTS, n]),
-                device,
-            ),
+            neighbors: neighbors.indices.clone(),
+            influence,
+            device: device.clone(),
+            tensors: OnceLock::new(),
         })
+    }
+
+    fn tensors(&self) -> &(Tensor<1, Int>, Tensor<3>) {
+        self.tensors.get_or_init(|| {
+            let indices: Vec<i64> = self.neighbors.iter().map(|&i| i as i64).collect();
+            (
+                Tensor::from_data(
+                    TensorData::new(indices, [self.neighbors.len()]),
+                    &self.device,
+                ),
+                Tensor::from_data(
+                    TensorData::new(
+                        self.influence.clone(),
+                        [self.num_queries, NUM_KERNEL_POINTS, self.num_neighbors],
+                    ),
+                    &self.device,
+                ),
+            )
+        })
+    }
+
+    /// The flat neighbour indices as a tensor.
+    ///
+    /// # Shapes
+    /// `(P * n)`.
+    pub fn indices(&self) -> Tensor<1, Int> {
+        self.tensors().0.clone()
+    }
+
+    /// The transposed influences as a tensor.
+    ///
+    /// # Shapes
+    /// `(P, 15, n)`.
+    pub fn influence_t(&self) -> Tensor<3> {
+        self.tensors().1.clone()
+    }
+
+    /// The device the tensors live on.
+    pub fn device(&self) -> &Device {
+        &self.device
     }
 }

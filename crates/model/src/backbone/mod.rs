@@ -18,6 +18,7 @@
 pub mod blocks;
 pub mod conv;
 pub mod geometry;
+pub mod host;
 pub mod tables;
 
 use burn::prelude::*;

@@ -22,11 +22,12 @@
 //! # Contraction
 //!
 //! Both parametrisations read `W_g[k, a, r] = W[w(r, k, a)]` for a weight row `w` ([`WeightRows`]).
-//! The convolution gathers the expanded `W_g` once per forward (a differentiable row select) and
-//! contracts with one GEMM of depth `15 · 6 · Cin`. Summing the gathered features over the pairs
-//! that share a row first would cut the GEMM depth to `27 · Cin` or `36 · Cin`, but on Flex the
-//! inner-dimension selects it needs cost more than the GEMM they save (measured on a stage-1
-//! sized layer: 2.2 s of selects vs. 0.7 s for the expanded GEMM, loaded 2-core machine).
+//! With composed ops (autodiff, GPU) the convolution gathers the expanded `W_g` once per forward
+//! (a differentiable row select) and contracts with one GEMM of depth `15 · 6 · Cin`. The fused
+//! CPU path ([`super::host::orbit_sums`]) first sums the gathered features over the pairs that
+//! share a row, `G[r, w] = Σ_{w(r,k,a) = w} F[k, a]`, and contracts `G` with the parameter itself:
+//! depth `27 · Cin` (`36 · Cin` for the reference layout), 3.3× fewer multiply-adds. As composed
+//! burn ops those sums are inner-dimension selects that cost more than the GEMM they save.
 
 use std::sync::OnceLock;
 

@@ -124,6 +124,20 @@ impl LearnableLogOptimalTransport {
         .mask_fill(col_valid_padded.bool_not(), -INF);
 
         // Log-domain Sinkhorn iterations, starting from u = v = 0.
+        if crate::host::enabled(&padded) {
+            let shape = [batch, num_rows + 1, num_cols + 1];
+            use crate::host::{host_data, values, values_mut};
+            let mut z = host_data(padded);
+            sinkhorn_fused(
+                values_mut(&mut z),
+                values(&host_data(log_mu)),
+                values(&host_data(log_nu)),
+                values(&host_data(norm)),
+                shape,
+                self.num_iterations,
+            );
+            return Tensor::from_data(z, &device);
+        }
         let log_mu = log_mu.reshape([batch, num_rows + 1, 1]);
         let log_nu = log_nu.reshape([batch, 1, num_cols + 1]);
         let mut u = Tensor::<3>::zeros([batch, num_rows + 1, 1], &device);
@@ -134,6 +148,65 @@ impl LearnableLogOptimalTransport {
         }
         padded + u + v - norm.reshape([batch, 1, 1])
     }
+}
+
+/// The fused-kernel path of the Sinkhorn loop (see [`crate::host`]): the iterations of
+/// [`LearnableLogOptimalTransport::forward`] per batch entry, on a matrix that stays in cache,
+/// with the same max-shifted log-sum-exp; `z` becomes `z + u + v - norm`.
+///
+/// # Shapes
+/// - `z`: `[B, R, C]` row-major, `log_mu`: `[B, R]`, `log_nu`: `[B, C]`, `norm`: `[B]`.
+fn sinkhorn_fused(
+    z: &mut [f32],
+    log_mu: &[f32],
+    log_nu: &[f32],
+    norm: &[f32],
+    [_, rows, cols]: [usize; 3],
+    num_iterations: usize,
+) {
+    use rayon::prelude::*;
+    z.par_chunks_mut(rows * cols)
+        .enumerate()
+        .for_each(|(b, z)| {
+            let (mu, nu) = (&log_mu[b * rows..][..rows], &log_nu[b * cols..][..cols]);
+            let mut u = vec![0.0f32; rows];
+            let mut v = vec![0.0f32; cols];
+            let (mut col_max, mut col_sum) = (vec![0.0f32; cols], vec![0.0f32; cols]);
+            for _ in 0..num_iterations {
+                for ((row, ui), &m) in z.chunks_exact(cols).zip(&mut u).zip(mu) {
+                    let max = row
+                        .iter()
+                        .zip(&v)
+                        .fold(f32::NEG_INFINITY, |acc, (&x, &vj)| acc.max(x + vj));
+                    let sum: f32 = row
+                        .iter()
+                        .zip(&v)
+                        .map(|(&x, &vj)| (x + vj - max).exp())
+                        .sum();
+                    *ui = m - (sum.ln() + max);
+                }
+                col_max.fill(f32::NEG_INFINITY);
+                for (row, &ui) in z.chunks_exact(cols).zip(&u) {
+                    for (c, &x) in col_max.iter_mut().zip(row) {
+                        *c = c.max(x + ui);
+                    }
+                }
+                col_sum.fill(0.0);
+                for (row, &ui) in z.chunks_exact(cols).zip(&u) {
+                    for ((s, &x), &c) in col_sum.iter_mut().zip(row).zip(&col_max) {
+                        *s += (x + ui - c).exp();
+                    }
+                }
+                for (((vj, &n), &s), &c) in v.iter_mut().zip(nu).zip(&col_sum).zip(&col_max) {
+                    *vj = n - (s.ln() + c);
+                }
+            }
+            for (row, &ui) in z.chunks_exact_mut(cols).zip(&u) {
+                for (x, &vj) in row.iter_mut().zip(&v) {
+                    *x = *x + ui + vj - norm[b];
+                }
+            }
+        });
 }
 
 #[cfg(test)]
@@ -246,22 +319,28 @@ mod tests {
 
     #[test]
     fn log_optimal_transport_matches_naive_f64_sinkhorn_and_its_marginals() {
-        let device = Device::flex();
+        // Plain CPU: the fused loop; autodiff: the composed ops.
+        for device in [Device::flex(), Device::flex().autodiff()] {
+            check_against_naive(&device);
+        }
+    }
+
+    fn check_against_naive(device: &Device) {
         let (rows, cols) = (4, 5);
         let scores: Vec<f32> = (0..rows * cols)
             .map(|k| ((k * 7 % 11) as f32 - 5.0) * 0.4)
             .collect();
         let row_valid = [true, true, false, true];
         let col_valid = [true, false, true, true, true];
-        let mut ot = OptimalTransportConfig::default().init(&device);
+        let mut ot = OptimalTransportConfig::default().init(device);
         ot.alpha = Param::from_tensor(Tensor::from_data(
             TensorData::new(vec![0.7f32], [1]),
-            &device,
+            device,
         ));
         let output = tensor_values(&ot.forward(
-            Tensor::from_data(TensorData::new(scores.clone(), [1, rows, cols]), &device),
-            bool_tensor(&row_valid, [1, rows], &device),
-            bool_tensor(&col_valid, [1, cols], &device),
+            Tensor::from_data(TensorData::new(scores.clone(), [1, rows, cols]), device),
+            bool_tensor(&row_valid, [1, rows], device),
+            bool_tensor(&col_valid, [1, cols], device),
         ));
         let scores64: Vec<f64> = scores.iter().map(|&s| f64::from(s)).collect();
         let expected = naive_log_ot(&scores64, rows, cols, 0.7, &row_valid, &col_valid, 100);

@@ -47,6 +47,9 @@ pub struct EmbeddingConfig {
     /// `proj_a(emb(a))` is linearly interpolated; 0 computes it exactly for every triplet.
     /// The angle index is bounded (`[0, 180/σ_a]`), so one small table serves both clouds.
     pub angle_table_step: f64,
+    /// Step (in distance-index units, multiples of `sigma_d`) of the table of
+    /// `proj_d(emb(d))`, which spans `[0, max d]` of each cloud; 0 computes it exactly per pair.
+    pub distance_table_step: f64,
 }
 
 impl EmbeddingConfig {
@@ -230,14 +233,33 @@ fn sinusoidal(indices: &[f32], div: &[f32], device: &Device) -> Tensor<2> {
     Tensor::from_data(TensorData::new(values, [indices.len(), d]), device)
 }
 
-/// `proj_a(emb(a))` tabulated at `a = i·step`, `i = 0..=⌈a_max/step⌉ + 1`.
-struct AngleTable {
+/// `proj(emb(x))` tabulated at `x = i·step`, `i = 0..=last` (`last·step` past the largest
+/// index), linearly interpolated.
+struct Table {
     values: Tensor<2>,
     step: f64,
     last: usize,
 }
 
-impl AngleTable {
+impl Table {
+    /// Tabulates `proj(emb(·))` over `[0, max]`.
+    fn new(proj: &Linear, div: &[f32], step: f64, max: f64, device: &Device) -> Self {
+        let last = (max / step).ceil() as usize + 1;
+        let grid: Vec<f32> = (0..=last).map(|i| (i as f64 * step) as f32).collect();
+        Self {
+            values: proj.forward(sinusoidal(&grid, div, device)),
+            step,
+            last,
+        }
+    }
+
+    /// The lower grid row and the weight of the upper one, for index `x`.
+    fn bracket(&self, x: f32) -> (usize, f32) {
+        let position = f64::from(x) / self.step;
+        let i = (position.floor().max(0.0) as usize).min(self.last - 1);
+        (i, (position - i as f64) as f32)
+    }
+
     /// Linear interpolation of the table at `indices`.
     ///
     /// # Shapes
@@ -245,14 +267,13 @@ impl AngleTable {
     fn interpolate(&self, indices: &[f32]) -> Tensor<2> {
         let device = self.values.device();
         let count = indices.len();
-        let mut lower = Vec::with_capacity(count);
-        let mut weights = Vec::with_capacity(count);
-        for &a in indices {
-            let position = f64::from(a) / self.step;
-            let i = (position.floor().max(0.0) as usize).min(self.last - 1);
-            lower.push(i as i64);
-            weights.push((position - i as f64) as f32);
-        }
+        let (lower, weights): (Vec<i64>, Vec<f32>) = indices
+            .iter()
+            .map(|&x| {
+                let (i, t) = self.bracket(x);
+                (i as i64, t)
+            })
+            .unzip();
         let upper: Vec<i64> = lower.iter().map(|i| i + 1).collect();
         let index = |values: Vec<i64>| {
             Tensor::<1, Int>::from_data(TensorData::new(values, [count]), &device)
@@ -264,16 +285,74 @@ impl AngleTable {
     }
 }
 
+/// The two grid rows of width `d` around a bracket and the weight of the upper one.
+fn rows_at(rows: &[f32], d: usize, (i, t): (usize, f32)) -> (&[f32], &[f32], f32) {
+    let (lo, hi) = rows[i * d..(i + 2) * d].split_at(d);
+    (lo, hi, t)
+}
+
+/// The fused-kernel path of the embedding (see [`crate::host`]): `E[n, m] = T_d(d[n, m]) +
+/// reduce_j T_a(a[n, m, j])` straight from the two tables, one pass over the output.
+///
+/// # Shapes
+/// - `d_idx`: `(N, N)`, `a_idx`: `(N, N, k)`;
+/// - output: `(N · N · d)` row-major.
+fn embed_fused(
+    d_idx: &[f32],
+    a_idx: &[f32],
+    k: usize,
+    distance: &Table,
+    angle: &Table,
+    reduction: AngleReduction,
+) -> Vec<f32> {
+    let d = distance.values.dims()[1];
+    let host = |table: &Table| crate::host::host_data(table.values.clone());
+    let (distance_rows, angle_rows) = (host(distance), host(angle));
+    let (distance_rows, angle_rows) = (
+        crate::host::values(&distance_rows),
+        crate::host::values(&angle_rows),
+    );
+    let scale = match reduction {
+        AngleReduction::Max => 1.0,
+        AngleReduction::Mean => 1.0 / k as f32,
+    };
+    let mut out = vec![0.0f32; d_idx.len() * d];
+    out.par_chunks_mut(d).enumerate().for_each_init(
+        || vec![0.0f32; d],
+        |reduced, (pair, e)| {
+            for j in 0..k {
+                let (lo, hi, t) = rows_at(angle_rows, d, angle.bracket(a_idx[pair * k + j]));
+                let values = lo.iter().zip(hi).map(|(&l, &h)| l + (h - l) * t);
+                match (j, reduction) {
+                    (0, _) => reduced.iter_mut().zip(values).for_each(|(r, v)| *r = v),
+                    (_, AngleReduction::Max) => {
+                        reduced
+                            .iter_mut()
+                            .zip(values)
+                            .for_each(|(r, v)| *r = r.max(v));
+                    }
+                    (_, AngleReduction::Mean) => {
+                        reduced.iter_mut().zip(values).for_each(|(r, v)| *r += v);
+                    }
+                }
+            }
+            let (lo, hi, t) = rows_at(distance_rows, d, distance.bracket(d_idx[pair]));
+            for (((o, &l), &h), &r) in e.iter_mut().zip(lo).zip(hi).zip(reduced.iter()) {
+                *o = (l + (h - l) * t) + r * scale;
+            }
+        },
+    );
+    out
+}
+
 impl GeometricStructureEmbedding {
     /// Its settings.
     pub fn config(&self) -> &EmbeddingConfig {
         &self.config
     }
 
-    /// Embeds one cloud of superpoints.
-    ///
-    /// The `(N, N, k, d)` angle embeddings are built in row chunks of about 32 MB, so the peak
-    /// beyond the `(N, N, d)` output stays bounded.
+    /// Embeds one cloud of superpoints: with both tables on the fused path, straight from the
+    /// tables; otherwise with composed ops.
     ///
     /// # Shapes
     /// - `points`: `N` points
@@ -287,40 +366,32 @@ impl GeometricStructureEmbedding {
         let (d_idx, a_idx) = embedding_indices(points, config.sigma_d, config.sigma_a, k)?;
         let device = self.proj_d.weight.device();
         let div: Vec<f32> = div_term(d).into_iter().map(|v| v as f32).collect();
-        let table = (config.angle_table_step > 0.0).then(|| {
-            let step = config.angle_table_step;
-            let last = (180.0 / config.sigma_a / step).ceil() as usize + 1;
-            let grid: Vec<f32> = (0..=last).map(|i| (i as f64 * step) as f32).collect();
-            AngleTable {
-                values: self.proj_a.forward(sinusoidal(&grid, &div, &device)),
-                step,
-                last,
-            }
-        });
-
-        let rows_per_chunk = (CHUNK_FLOATS / (n * k * d).max(1)).clamp(1, n);
-        let mut chunks = Vec::with_capacity(n.div_ceil(rows_per_chunk));
-        for start in (0..n).step_by(rows_per_chunk) {
-            let rows = rows_per_chunk.min(n - start);
-            let pairs = rows * n;
-            let distance = self.proj_d.forward(sinusoidal(
-                &d_idx[start * n..start * n + pairs],
+        let angle_table = (config.angle_table_step > 0.0).then(|| {
+            Table::new(
+                &self.proj_a,
                 &div,
+                config.angle_table_step,
+                180.0 / config.sigma_a,
                 &device,
-            ));
-            let angles = &a_idx[start * n * k..(start * n + pairs) * k];
-            let angle = match &table {
-                Some(table) => table.interpolate(angles),
-                None => self.proj_a.forward(sinusoidal(angles, &div, &device)),
+            )
+        });
+        let distance_table = (config.distance_table_step > 0.0).then(|| {
+            let max = d_idx.iter().fold(0.0f32, |m, &v| m.max(v));
+            Table::new(
+                &self.proj_d,
+                &div,
+                config.distance_table_step,
+                f64::from(max),
+                &device,
+            )
+        });
+        let embeddings = match (&distance_table, &angle_table) {
+            (Some(distance), Some(angle)) if crate::host::enabled(&distance.values) => {
+                let values = embed_fused(&d_idx, &a_idx, k, distance, angle, config.reduction_a);
+                crate::host::from_host(values, [n, n, d], &device)
             }
-            .reshape([pairs, k, d]);
-            let angle = match config.reduction_a {
-                AngleReduction::Max => angle.max_dim(1),
-                AngleReduction::Mean => angle.mean_dim(1),
-            };
-            chunks.push((distance + angle.reshape([pairs, d])).reshape([rows, n, d]));
-        }
-        let embeddings = Tensor::cat(chunks, 0);
+            _ => self.embed_composed(n, &d_idx, &a_idx, &div, &distance_table, &angle_table),
+        };
 
         let equivariant = (config.n_level_equiv > 0).then(|| {
             let values = equivariant_embedding(points, &self.sections, config.n_level_equiv);
@@ -333,6 +404,48 @@ impl GeometricStructureEmbedding {
             embeddings,
             equivariant,
         })
+    }
+
+    /// The composed-op path of the embedding (differentiable; exact where a table is absent),
+    /// in row chunks of about 32 MB so the peak beyond the `(N, N, d)` output stays bounded.
+    ///
+    /// # Shapes
+    /// - `d_idx`: `(N, N)`, `a_idx`: `(N, N, k)`;
+    /// - output: `E (N, N, d)`.
+    fn embed_composed(
+        &self,
+        n: usize,
+        d_idx: &[f32],
+        a_idx: &[f32],
+        div: &[f32],
+        distance_table: &Option<Table>,
+        angle_table: &Option<Table>,
+    ) -> Tensor<3> {
+        let (k, d) = (self.config.angle_k, self.config.hidden_dim);
+        let device = self.proj_d.weight.device();
+        let rows_per_chunk = (CHUNK_FLOATS / (n * k * d).max(1)).clamp(1, n);
+        let mut chunks = Vec::with_capacity(n.div_ceil(rows_per_chunk));
+        for start in (0..n).step_by(rows_per_chunk) {
+            let rows = rows_per_chunk.min(n - start);
+            let pairs = rows * n;
+            let distances = &d_idx[start * n..start * n + pairs];
+            let distance = match distance_table {
+                Some(table) => table.interpolate(distances),
+                None => self.proj_d.forward(sinusoidal(distances, div, &device)),
+            };
+            let angles = &a_idx[start * n * k..(start * n + pairs) * k];
+            let angle = match angle_table {
+                Some(table) => table.interpolate(angles),
+                None => self.proj_a.forward(sinusoidal(angles, div, &device)),
+            }
+            .reshape([pairs, k, d]);
+            let angle = match self.config.reduction_a {
+                AngleReduction::Max => angle.max_dim(1),
+                AngleReduction::Mean => angle.mean_dim(1),
+            };
+            chunks.push((distance + angle.reshape([pairs, d])).reshape([rows, n, d]));
+        }
+        Tensor::cat(chunks, 0)
     }
 
     /// The official frozen entries of this module, keys relative to it: `embedding.div_term`

@@ -141,6 +141,12 @@ pub struct TransformerConfig {
     /// ≲ step² / 8 · |f''| (about 1e-7 at the default), far below float32-vs-float64 noise.
     #[serde(default = "default_angle_table_step")]
     pub angle_table_step: f64,
+    /// Not an official key: step of the interpolation table of the distance embedding
+    /// `proj_d(emb(d))`, in distance-index units (multiples of `sigma_d`; default
+    /// [`DEFAULT_DISTANCE_TABLE_STEP`]; 0 = exact, one projection per pair as officially).
+    /// The table spans each cloud's largest distance.
+    #[serde(default = "default_distance_table_step")]
+    pub distance_table_step: f64,
 }
 
 /// Default [`TransformerConfig::angle_table_step`].
@@ -148,6 +154,14 @@ pub const DEFAULT_ANGLE_TABLE_STEP: f64 = 1e-3;
 
 fn default_angle_table_step() -> f64 {
     DEFAULT_ANGLE_TABLE_STEP
+}
+
+/// Default [`TransformerConfig::distance_table_step`] (1 mm at `sigma_d` = 0.2 m): the
+/// interpolation error is ≲ step² / 8 for the fastest frequency (1 per index unit).
+pub const DEFAULT_DISTANCE_TABLE_STEP: f64 = 5e-3;
+
+fn default_distance_table_step() -> f64 {
+    DEFAULT_DISTANCE_TABLE_STEP
 }
 
 impl Default for TransformerConfig {
@@ -176,6 +190,7 @@ impl TransformerConfig {
             n_level_equiv: 0,
             attn_r_positive: PositiveMap::Softplus,
             angle_table_step: DEFAULT_ANGLE_TABLE_STEP,
+            distance_table_step: DEFAULT_DISTANCE_TABLE_STEP,
         }
     }
 
@@ -240,11 +255,15 @@ impl TransformerConfig {
                 return fail(format!("{name} must be positive and finite, got {value}"));
             }
         }
-        let step = self.angle_table_step;
-        if !(step.is_finite() && (0.0..=0.1).contains(&step)) {
-            return fail(format!(
-                "angle_table_step must be in [0, 0.1] (0 = exact), got {step}"
-            ));
+        for (name, step) in [
+            ("angle_table_step", self.angle_table_step),
+            ("distance_table_step", self.distance_table_step),
+        ] {
+            if !(step.is_finite() && (0.0..=0.1).contains(&step)) {
+                return fail(format!(
+                    "{name} must be in [0, 0.1] (0 = exact), got {step}"
+                ));
+            }
         }
         if self.n_level_equiv > 2 {
             return fail(format!(
@@ -336,6 +355,7 @@ impl TransformerConfig {
             reduction_a: self.reduction_a,
             n_level_equiv: self.n_level_equiv,
             angle_table_step: self.angle_table_step,
+            distance_table_step: self.distance_table_step,
         };
         let layers = self
             .blocks

@@ -1,0 +1,184 @@
+//! Fused CPU kernels of the backbone's inference path (see [`crate::host`]): the convolution's
+//! gather, influence contraction and weight-row sums in one pass per query, max pooling and
+//! GroupNorm with its activation. Each has a composed-op twin in `conv` / `blocks`; tests
+//! compare the two.
+
+use rayon::prelude::*;
+
+use super::geometry::ConvGeometry;
+use super::tables::{NUM_ANCHORS, NUM_KERNEL_POINTS, WeightRows};
+
+/// Queries per rayon task (the per-query work is 10–100 µs).
+const QUERIES_PER_TASK: usize = 16;
+/// Rows per partial sum of the GroupNorm statistics; partials are added in order, so the
+/// result does not depend on the thread count.
+const ROWS_PER_PARTIAL: usize = 4096;
+
+/// The row sums `G[p, r, w, c] = Σ_{(k, a): w(r, k, a) = w} F[p, k, a, c]` of the gathered,
+/// influence-weighted features `F[p, k, a, c] = Σ_j h[p, k, j] x[nb[p, j], a, c]`, for the
+/// queries `queries` (sentinel neighbours contribute nothing). Contracting `G` with the
+/// `(rows, Cin, Cout)` weight is the convolution, with GEMM depth `rows · Cin` instead of
+/// `15 · 6 · Cin`.
+///
+/// # Shapes
+/// - `x`: `(S, 6, Cin)` row-major;
+/// - returns `(len(queries), 6, rows, Cin)` row-major.
+pub fn orbit_sums(
+    x: &[f32],
+    cin: usize,
+    geometry: &ConvGeometry,
+    rows: &WeightRows,
+    queries: std::ops::Range<usize>,
+) -> Vec<f32> {
+    let (n, width) = (geometry.num_neighbors, NUM_ANCHORS * cin);
+    let out_width = NUM_ANCHORS * rows.num_rows * cin;
+    let mut out = vec![0.0f32; queries.len() * out_width];
+    // F and G of one query live in per-thread scratch (in cache); G is then copied out whole.
+    out.par_chunks_mut(QUERIES_PER_TASK * out_width)
+        .enumerate()
+        .for_each_init(
+            || {
+                (
+                    vec![0.0f32; NUM_KERNEL_POINTS * width],
+                    vec![0.0f32; out_width],
+                )
+            },
+            |(f, g), (task, block)| {
+                for (i, out) in block.chunks_mut(out_width).enumerate() {
+                    let p = queries.start + task * QUERIES_PER_TASK + i;
+                    f.fill(0.0);
+                    let h =
+                        &geometry.influence[p * NUM_KERNEL_POINTS * n..][..NUM_KERNEL_POINTS * n];
+                    for (j, &s) in geometry.neighbors[p * n..(p + 1) * n].iter().enumerate() {
+                        let Some(xs) = x.get(s * width..(s + 1) * width) else {
+                            continue;
+                        };
+                        for (k, fk) in f.chunks_exact_mut(width).enumerate() {
+                            let w = h[k * n + j];
+                            if w != 0.0 {
+                                fk.iter_mut().zip(xs).for_each(|(o, &v)| *o += w * v);
+                            }
+                        }
+                    }
+                    g.fill(0.0);
+                    for (ka, fka) in f.chunks_exact(cin).enumerate() {
+                        let (k, a) = (ka / NUM_ANCHORS, ka % NUM_ANCHORS);
+                        for r in 0..NUM_ANCHORS {
+                            let at = (r * rows.num_rows + rows.row(r, k, a)) * cin;
+                            g[at..at + cin]
+                                .iter_mut()
+                                .zip(fka)
+                                .for_each(|(o, &v)| *o += v);
+                        }
+                    }
+                    out.copy_from_slice(g);
+                }
+            },
+        );
+    out
+}
+
+/// Max over each query's neighbours, a zero row standing for the sentinel (the official
+/// `max_pool` pads with zeros).
+///
+/// # Shapes
+/// - `x`: `(S, width)` row-major;
+/// - returns `(P, width)`.
+pub fn max_pool(x: &[f32], width: usize, geometry: &ConvGeometry) -> Vec<f32> {
+    let n = geometry.num_neighbors;
+    let mut out = vec![f32::NEG_INFINITY; geometry.num_queries * width];
+    out.par_chunks_mut(width)
+        .zip(geometry.neighbors.par_chunks(n))
+        .for_each(|(o, row)| {
+            for &s in row {
+                match x.get(s * width..(s + 1) * width) {
+                    Some(xs) => o.iter_mut().zip(xs).for_each(|(m, &v)| *m = m.max(v)),
+                    None => o.iter_mut().for_each(|m| *m = m.max(0.0)),
+                }
+            }
+        });
+    out
+}
+
+/// Per-channel `Σ_rows term(x[row, c], centre[c])` in `f64`, in fixed row blocks added in order
+/// (so the result does not depend on the thread count). Accumulating per channel keeps the
+/// inner loop free of a serial dependency, so it vectorises.
+fn channel_sums(x: &[f32], centre: &[f64], square: bool) -> Vec<f64> {
+    let c = centre.len();
+    x.par_chunks(ROWS_PER_PARTIAL * c)
+        .map(|block| {
+            let mut sums = vec![0.0f64; c];
+            for row in block.chunks_exact(c) {
+                for ((s, &v), &m) in sums.iter_mut().zip(row).zip(centre) {
+                    let d = f64::from(v) - m;
+                    *s += if square { d * d } else { d };
+                }
+            }
+            sums
+        })
+        .collect::<Vec<_>>()
+        .into_iter()
+        .fold(vec![0.0; c], |mut acc, partial| {
+            acc.iter_mut().zip(partial).for_each(|(a, v)| *a += v);
+            acc
+        })
+}
+
+/// GroupNorm of `(M, C)` rows in place, statistics per group of `C / groups` channels over all
+/// M rows (mean, then the mean square of the centred values, in `f64`), then the affine map and,
+/// with `slope`, LeakyReLU.
+///
+/// # Shapes
+/// `x`: `(M, C)` row-major; `weight`, `bias`: `(C)`.
+pub fn group_norm(
+    x: &mut [f32],
+    weight: &[f32],
+    bias: &[f32],
+    groups: usize,
+    eps: f64,
+    slope: Option<f32>,
+) {
+    let c = weight.len();
+    let per_group = c / groups;
+    let count = (x.len() / c * per_group) as f64;
+    let per_channel = |sums: Vec<f64>| -> Vec<f64> {
+        let by_group: Vec<f64> = sums
+            .chunks_exact(per_group)
+            .map(|g| g.iter().sum())
+            .collect();
+        (0..c).map(|ch| by_group[ch / per_group] / count).collect()
+    };
+    let means = per_channel(channel_sums(x, &vec![0.0; c], false));
+    let variances = per_channel(channel_sums(x, &means, true));
+    let (scale, shift): (Vec<f32>, Vec<f32>) = (0..c)
+        .map(|ch| {
+            let s = f64::from(weight[ch]) / (variances[ch] + eps).sqrt();
+            (s as f32, (f64::from(bias[ch]) - means[ch] * s) as f32)
+        })
+        .unzip();
+    // LeakyReLU with a slope below 1 is max(y, slope · y); slope 1 is the identity.
+    let slope = slope.unwrap_or(1.0);
+    x.par_chunks_mut(ROWS_PER_PARTIAL * c).for_each(|block| {
+        for row in block.chunks_exact_mut(c) {
+            for ((v, &s), &b) in row.iter_mut().zip(&scale).zip(&shift) {
+                let y = *v * s + b;
+                *v = y.max(y * slope);
+            }
+        }
+    });
+}
+
+/// `x = LeakyReLU(x + y)` in place (the residual join of the bottleneck block).
+///
+/// # Shapes
+/// `x`, `y`: the same length.
+pub fn add_leaky(x: &mut [f32], y: &[f32], slope: f32) {
+    x.par_chunks_mut(1 << 16)
+        .zip(y.par_chunks(1 << 16))
+        .for_each(|(x, y)| {
+            for (a, &b) in x.iter_mut().zip(y) {
+                let s = *a + b;
+                *a = s.max(s * slope);
+            }
+        });
+}
