@@ -17,6 +17,31 @@ use crate::backbone::{BackboneInput, NeighborIndices};
 use crate::se3et::StackedPyramid;
 use crate::weights::{LoadReport, load_module_from_bytes};
 
+/// The `num` points of a demo cloud (`data/demo/<name>`, shipped with the repo) nearest its
+/// centroid, in file order: a compact real crop.
+///
+/// # Panics
+/// If the demo cloud cannot be read.
+pub fn demo_crop(name: &str, num: usize) -> Vec<[f32; 3]> {
+    let file = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../data/demo")
+        .join(name);
+    let points = se3et_cloud::io::read(&file).expect("demo cloud").points;
+    let n = points.len() as f64;
+    let c: [f64; 3] =
+        std::array::from_fn(|i| points.iter().map(|p| f64::from(p[i])).sum::<f64>() / n);
+    let d2 = |p: &[f32; 3]| {
+        (0..3)
+            .map(|i| (f64::from(p[i]) - c[i]).powi(2))
+            .sum::<f64>()
+    };
+    let mut order: Vec<usize> = (0..points.len()).collect();
+    order.sort_by(|&a, &b| d2(&points[a]).total_cmp(&d2(&points[b])).then(a.cmp(&b)));
+    order.truncate(num);
+    order.sort_unstable();
+    order.into_iter().map(|i| points[i]).collect()
+}
+
 /// The shared reference folder: `$SE3ET_SHARED` if set, else `<workspace root>/../shared`.
 ///
 /// Returns `None` when the folder does not exist (a user's clone without the reference material).

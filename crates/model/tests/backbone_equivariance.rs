@@ -14,33 +14,12 @@ use se3et_model::backbone::{
     BackboneConfig, BackboneInput, BackboneOutput, ConvGeometry, E2pn, SimpleBlockEpn,
     WeightParametrization,
 };
-use se3et_model::test_util::tensor_values;
-
-/// The `num` points of `cloud` nearest its centroid, in file order.
-fn crop(path: &str, num: usize) -> Vec<[f32; 3]> {
-    let file = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../..")
-        .join(path);
-    let points = se3et_cloud::io::read(&file).expect("demo cloud").points;
-    let n = points.len() as f64;
-    let c: [f64; 3] =
-        std::array::from_fn(|i| points.iter().map(|p| f64::from(p[i])).sum::<f64>() / n);
-    let d2 = |p: &[f32; 3]| {
-        (0..3)
-            .map(|i| (f64::from(p[i]) - c[i]).powi(2))
-            .sum::<f64>()
-    };
-    let mut order: Vec<usize> = (0..points.len()).collect();
-    order.sort_by(|&a, &b| d2(&points[a]).total_cmp(&d2(&points[b])).then(a.cmp(&b)));
-    order.truncate(num);
-    order.sort_unstable();
-    order.into_iter().map(|i| points[i]).collect()
-}
+use se3et_model::test_util::{demo_crop, tensor_values};
 
 fn demo_input(device: &Device) -> BackboneInput {
     let pyramid = build_pyramid(
-        &crop("data/demo/ref.npy", 1200),
-        &crop("data/demo/src.npy", 1200),
+        &demo_crop("ref.npy", 1200),
+        &demo_crop("src.npy", 1200),
         &PyramidConfig::three_dmatch(),
     )
     .expect("pyramid");

@@ -11,7 +11,7 @@ use se3et_model::backbone::{
     WeightParametrization, max_pool,
 };
 use se3et_model::host;
-use se3et_model::test_util::tensor_values;
+use se3et_model::test_util::{demo_crop, tensor_values};
 
 fn fused() -> Device {
     Device::flex()
@@ -39,27 +39,6 @@ fn random<const D: usize>(shape: [usize; D], seed: u64) -> TensorData {
     Tensor::<D>::random(shape, Distribution::Uniform(-1.0, 1.0), &device).into_data()
 }
 
-/// The `num` points of a demo cloud nearest its centroid, in file order.
-fn crop(name: &str, num: usize) -> Vec<[f32; 3]> {
-    let file = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../data/demo")
-        .join(name);
-    let points = se3et_cloud::io::read(&file).expect("demo cloud").points;
-    let n = points.len() as f64;
-    let c: [f64; 3] =
-        std::array::from_fn(|i| points.iter().map(|p| f64::from(p[i])).sum::<f64>() / n);
-    let d2 = |p: &[f32; 3]| {
-        (0..3)
-            .map(|i| (f64::from(p[i]) - c[i]).powi(2))
-            .sum::<f64>()
-    };
-    let mut order: Vec<usize> = (0..points.len()).collect();
-    order.sort_by(|&a, &b| d2(&points[a]).total_cmp(&d2(&points[b])).then(a.cmp(&b)));
-    order.truncate(num);
-    order.sort_unstable();
-    order.into_iter().map(|i| points[i]).collect()
-}
-
 #[test]
 fn the_fused_path_is_taken_exactly_for_f32_tensors_on_flex_without_autodiff() {
     assert!(host::enabled(&Tensor::<1>::zeros([2], &fused())));
@@ -71,8 +50,8 @@ fn the_fused_path_is_taken_exactly_for_f32_tensors_on_flex_without_autodiff() {
 #[test]
 fn fused_backbone_matches_the_composed_ops_for_both_parametrisations() {
     let pyramid = build_pyramid(
-        &crop("ref.npy", 1000),
-        &crop("src.npy", 1000),
+        &demo_crop("ref.npy", 1000),
+        &demo_crop("src.npy", 1000),
         &PyramidConfig::three_dmatch(),
     )
     .expect("pyramid");
