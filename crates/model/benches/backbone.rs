@@ -1,11 +1,13 @@
 //! Forward time and peak memory of the full-size SE3ET-I backbone (3DMatch widths) on the demo
 //! pair (data/demo, 18,977 + 15,953 points, neighbour limits [38, 36, 36, 38]), for both weight
-//! parametrisations in the same run.
+//! parametrisations in the same run; and, as the peer, the same equivariant backbone on the
+//! composed burn ops (Flex with autodiff, the path training runs) against the fused CPU kernels.
 //!
 //! Run: `cargo bench -p se3et-model --bench backbone` (prints to stderr).
 
 use std::time::Instant;
 
+use burn::module::Module;
 use burn::prelude::*;
 use se3et_cloud::pyramid::{PyramidConfig, build_pyramid};
 use se3et_model::backbone::{BackboneConfig, BackboneInput, WeightParametrization};
@@ -39,7 +41,7 @@ fn main() {
             .with_parametrization(parametrization)
             .init(&device)
             .expect("config");
-        let params = burn::module::Module::num_params(&backbone);
+        let params = backbone.num_params();
         reset_peak_rss();
         let before = peak_rss_mib();
         let mut times = Vec::new();
@@ -62,5 +64,26 @@ fn main() {
     eprintln!(
         "Reference / Equivariant forward time: {:.2}",
         medians[1] / medians[0]
+    );
+
+    device.seed(0);
+    let backbone = BackboneConfig::se3et_3dmatch()
+        .init(&device)
+        .expect("config");
+    let autodiff = device.clone().autodiff();
+    let composed = backbone.to_device(&autodiff);
+    let input = BackboneInput::from_pyramid(&pyramid, &autodiff).expect("input");
+    let mut times = Vec::new();
+    for _ in 0..2 {
+        let start = Instant::now();
+        let out = composed.forward(&input).expect("forward");
+        let _ = out.feats_f.to_data();
+        times.push(start.elapsed().as_secs_f64());
+    }
+    eprintln!(
+        "Equivariant on composed ops (autodiff): forward {:.3} s (first {:.3} s); composed / fused: {:.2}",
+        times[1],
+        times[0],
+        times[1] / medians[0]
     );
 }
