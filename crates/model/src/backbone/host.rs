@@ -32,46 +32,57 @@ pub fn orbit_sums(
 ) -> Vec<f32> {
     let (n, width) = (geometry.num_neighbors, NUM_ANCHORS * cin);
     let out_width = NUM_ANCHORS * rows.num_rows * cin;
+    // members[r · rows + w]: the (k, a) pairs summed into G[r, w] (1, 2 or 4 of them).
+    let mut members = vec![Vec::new(); NUM_ANCHORS * rows.num_rows];
+    for k in 0..NUM_KERNEL_POINTS {
+        for a in 0..NUM_ANCHORS {
+            for r in 0..NUM_ANCHORS {
+                members[r * rows.num_rows + rows.row(r, k, a)].push(k * NUM_ANCHORS + a);
+            }
+        }
+    }
     let mut out = vec![0.0f32; queries.len() * out_width];
-    // F and G of one query live in per-thread scratch (in cache); G is then copied out whole.
     out.par_chunks_mut(QUERIES_PER_TASK * out_width)
         .enumerate()
         .for_each_init(
             || {
                 (
                     vec![0.0f32; NUM_KERNEL_POINTS * width],
-                    vec![0.0f32; out_width],
+                    vec![(0usize, 0usize, 0.0f32); NUM_KERNEL_POINTS * n],
                 )
             },
-            |(f, g), (task, block)| {
-                for (i, out) in block.chunks_mut(out_width).enumerate() {
+            |(f, nonzero), (task, block)| {
+                for (i, g) in block.chunks_mut(out_width).enumerate() {
                     let p = queries.start + task * QUERIES_PER_TASK + i;
-                    f.fill(0.0);
                     let h =
                         &geometry.influence[p * NUM_KERNEL_POINTS * n..][..NUM_KERNEL_POINTS * n];
+                    // Compact the ~30 % non-zero influences without branching on each one.
+                    let mut count = 0;
                     for (j, &s) in geometry.neighbors[p * n..(p + 1) * n].iter().enumerate() {
-                        let Some(xs) = x.get(s * width..(s + 1) * width) else {
-                            continue;
-                        };
-                        for (k, fk) in f.chunks_exact_mut(width).enumerate() {
+                        for k in 0..NUM_KERNEL_POINTS {
                             let w = h[k * n + j];
-                            if w != 0.0 {
-                                fk.iter_mut().zip(xs).for_each(|(o, &v)| *o += w * v);
-                            }
+                            nonzero[count] = (s, k, w);
+                            count += usize::from(w != 0.0);
                         }
                     }
-                    g.fill(0.0);
-                    for (ka, fka) in f.chunks_exact(cin).enumerate() {
-                        let (k, a) = (ka / NUM_ANCHORS, ka % NUM_ANCHORS);
-                        for r in 0..NUM_ANCHORS {
-                            let at = (r * rows.num_rows + rows.row(r, k, a)) * cin;
-                            g[at..at + cin]
-                                .iter_mut()
-                                .zip(fka)
+                    f.fill(0.0);
+                    for &(s, k, w) in &nonzero[..count] {
+                        // Sentinel neighbours have zero influence, so s is a support point.
+                        let xs = &x[s * width..(s + 1) * width];
+                        f[k * width..(k + 1) * width]
+                            .iter_mut()
+                            .zip(xs)
+                            .for_each(|(o, &v)| *o += w * v);
+                    }
+                    for (gw, pairs) in g.chunks_exact_mut(cin).zip(&members) {
+                        let (first, rest) = pairs.split_first().expect("every row has a pair");
+                        gw.copy_from_slice(&f[first * cin..(first + 1) * cin]);
+                        for &ka in rest {
+                            gw.iter_mut()
+                                .zip(&f[ka * cin..(ka + 1) * cin])
                                 .for_each(|(o, &v)| *o += v);
                         }
                     }
-                    out.copy_from_slice(g);
                 }
             },
         );
