@@ -536,3 +536,38 @@ fn interpolated_embedding_matches_the_exact_one_within_float_noise() {
     let error = relative_error(&fused, &composed);
     assert!(error <= 1e-6, "fused vs composed: relative error {error:e}");
 }
+
+#[test]
+fn a_cloud_too_wide_for_the_distance_table_is_embedded_exactly() {
+    let tables = AnchorTables::octahedral();
+    let build = |distance_step| {
+        deterministic(
+            EmbeddingConfig {
+                hidden_dim: 32,
+                sigma_d: 0.2,
+                sigma_a: 15.0,
+                angle_k: 3,
+                reduction_a: AngleReduction::Max,
+                n_level_equiv: 0,
+                angle_table_step: 1e-3,
+                distance_table_step: distance_step,
+            }
+            .init(tables.sections.clone(), &device()),
+            120,
+        )
+    };
+    // 200 m across: 1000 distance units of sigma_d, 200,000 table rows at the default step.
+    let wide: Vec<[f32; 3]> = points(12, 121)
+        .iter()
+        .map(|p| p.map(|c| c * 100.0))
+        .collect();
+    let tabulated = build(5e-3).forward(&wide).unwrap().embeddings;
+    let exact = build(0.0).forward(&wide).unwrap().embeddings;
+    assert_eq!(tensor_values(&tabulated), tensor_values(&exact));
+    // A room-sized cloud does use the table: the results differ in the last bits.
+    let room = points(12, 121);
+    let tabulated = build(5e-3).forward(&room).unwrap().embeddings;
+    let exact = build(0.0).forward(&room).unwrap().embeddings;
+    assert_ne!(tensor_values(&tabulated), tensor_values(&exact));
+    assert!(relative_error(&tabulated, &exact) <= 1e-6);
+}

@@ -27,6 +27,8 @@ const Y0: f64 = 0.282_094_791_773_878_1;
 const Y1_FACTOR: f64 = 0.488_602_511_902_919_9;
 /// Floats per embedding chunk (about 32 MB), bounding the `(rows, N, k, d)` angle embeddings.
 const CHUNK_FLOATS: usize = 8 << 20;
+/// Most rows of an interpolation table (16 MB at d = 256); beyond, the embedding is exact.
+const MAX_TABLE_ROWS: usize = 1 << 14;
 
 /// Settings of [`GeometricStructureEmbedding`] (a subset of [`super::TransformerConfig`]).
 #[derive(Debug, Clone, PartialEq)]
@@ -48,7 +50,8 @@ pub struct EmbeddingConfig {
     /// The angle index is bounded (`[0, 180/σ_a]`), so one small table serves both clouds.
     pub angle_table_step: f64,
     /// Step (in distance-index units, multiples of `sigma_d`) of the table of
-    /// `proj_d(emb(d))`, which spans `[0, max d]` of each cloud; 0 computes it exactly per pair.
+    /// `proj_d(emb(d))`, which spans `[0, max d]` of each cloud (exact beyond `MAX_TABLE_ROWS`
+    /// rows); 0 computes it exactly per pair.
     pub distance_table_step: f64,
 }
 
@@ -375,16 +378,21 @@ impl GeometricStructureEmbedding {
                 &device,
             )
         });
-        let distance_table = (config.distance_table_step > 0.0).then(|| {
-            let max = d_idx.iter().fold(0.0f32, |m, &v| m.max(v));
-            Table::new(
-                &self.proj_d,
-                &div,
-                config.distance_table_step,
-                f64::from(max),
-                &device,
-            )
-        });
+        // The distance table spans this cloud's largest distance; a cloud far wider than
+        // sigma_d (e.g. coordinates in the wrong unit) would need an outsized table, so it is
+        // embedded exactly instead.
+        let max_distance = f64::from(d_idx.iter().fold(0.0f32, |m, &v| m.max(v)));
+        let distance_table = (config.distance_table_step > 0.0
+            && max_distance / config.distance_table_step <= MAX_TABLE_ROWS as f64)
+            .then(|| {
+                Table::new(
+                    &self.proj_d,
+                    &div,
+                    config.distance_table_step,
+                    max_distance,
+                    &device,
+                )
+            });
         let embeddings = match (&distance_table, &angle_table) {
             (Some(distance), Some(angle)) if crate::host::enabled(&distance.values) => {
                 let values = embed_fused(&d_idx, &a_idx, k, distance, angle, config.reduction_a);

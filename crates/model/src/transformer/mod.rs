@@ -144,7 +144,8 @@ pub struct TransformerConfig {
     /// Not an official key: step of the interpolation table of the distance embedding
     /// `proj_d(emb(d))`, in distance-index units (multiples of `sigma_d`; default
     /// [`DEFAULT_DISTANCE_TABLE_STEP`]; 0 = exact, one projection per pair as officially).
-    /// The table spans each cloud's largest distance.
+    /// The table spans each cloud's largest distance, up to 16,384 rows; a wider cloud is
+    /// embedded exactly.
     #[serde(default = "default_distance_table_step")]
     pub distance_table_step: f64,
 }
