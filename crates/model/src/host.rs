@@ -13,17 +13,13 @@ use burn::tensor::{DType, Device, Tensor, TensorData};
 /// Whether `tensor` takes the fused-kernel path: an `f32` tensor on the Flex device without
 /// autodiff.
 pub fn enabled<const D: usize>(tensor: &Tensor<D>) -> bool {
-    tensor.dtype() == DType::F32 && device_enabled(&tensor.device())
+    let device = tensor.device();
+    tensor.dtype() == DType::F32 && !device.is_autodiff() && device == Device::flex()
 }
 
-/// Whether tensors on `device` take the fused-kernel path (`f32` assumed): Flex without autodiff.
-pub fn device_enabled(device: &Device) -> bool {
-    !device.is_autodiff() && *device == Device::flex()
-}
-
-/// The host buffer of a tensor; read it with [`values`] / [`values_mut`] (no copy when the
-/// buffer is not shared, unlike converting it to a `Vec`, which re-allocates to drop burn's
-/// alignment).
+/// The host buffer of a tensor, to read with [`values`] ([`in_place`] edits one). No copy when
+/// the buffer is not shared, unlike converting it to a `Vec`, which re-allocates to drop burn's
+/// alignment.
 pub(crate) fn host_data<const D: usize>(tensor: Tensor<D>) -> TensorData {
     tensor.into_data()
 }
@@ -41,9 +37,21 @@ pub(crate) fn values(data: &TensorData) -> &[f32] {
 ///
 /// # Panics
 /// As [`values`].
-pub(crate) fn values_mut(data: &mut TensorData) -> &mut [f32] {
+fn values_mut(data: &mut TensorData) -> &mut [f32] {
     data.as_mut_slice::<f32>()
         .expect("the fused path runs on f32 tensors")
+}
+
+/// Runs `kernel` on the values of `tensor` in place and returns the tensor (no copy when the
+/// buffer is not shared).
+pub(crate) fn in_place<const D: usize>(
+    tensor: Tensor<D>,
+    kernel: impl FnOnce(&mut [f32]),
+) -> Tensor<D> {
+    let device = tensor.device();
+    let mut data = host_data(tensor);
+    kernel(values_mut(&mut data));
+    Tensor::from_data(data, &device)
 }
 
 /// A tensor of `shape` from row-major values.

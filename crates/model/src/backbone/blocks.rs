@@ -50,18 +50,18 @@ fn group_norm_rows(
 ) -> Tensor<2> {
     let [m, c] = x.dims();
     if crate::host::enabled(&x) {
-        let device = x.device();
-        use crate::host::{host_data, values, values_mut};
-        let mut data = host_data(x);
-        super::host::group_norm(
-            values_mut(&mut data),
-            values(&host_data(params.weight.val())),
-            values(&host_data(params.bias.val())),
-            num_groups,
-            GROUP_NORM_EPS,
-            leaky.then_some(LEAKY_RELU_SLOPE as f32),
-        );
-        return Tensor::from_data(data, &device);
+        use crate::host::{host_data, values};
+        let (weight, bias) = (host_data(params.weight.val()), host_data(params.bias.val()));
+        return crate::host::in_place(x, |x| {
+            super::host::group_norm(
+                x,
+                values(&weight),
+                values(&bias),
+                num_groups,
+                GROUP_NORM_EPS,
+                leaky.then_some(LEAKY_RELU_SLOPE as f32),
+            );
+        });
     }
     let grouped = x.reshape([m, num_groups, c / num_groups]);
     let mean = grouped.clone().mean_dim(2).mean_dim(0);
@@ -263,15 +263,10 @@ impl ResnetBottleneckBlockEpn {
             None => skip,
         };
         if crate::host::enabled(&y) {
-            use crate::host::{host_data, values, values_mut};
-            let device = y.device();
-            let mut data = host_data(y);
-            super::host::add_leaky(
-                values_mut(&mut data),
-                values(&host_data(shortcut)),
-                LEAKY_RELU_SLOPE as f32,
-            );
-            return Tensor::from_data(data, &device);
+            let shortcut = crate::host::host_data(shortcut);
+            return crate::host::in_place(y, |y| {
+                super::host::add_leaky(y, crate::host::values(&shortcut), LEAKY_RELU_SLOPE as f32);
+            });
         }
         leaky_relu(y + shortcut)
     }

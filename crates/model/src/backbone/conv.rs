@@ -15,9 +15,6 @@ use super::tables::{
 /// Largest number of floats of the gathered neighbour features held at once; the queries are
 /// processed in chunks of this size so memory stays bounded on large clouds.
 pub(crate) const CHUNK_FLOATS: usize = 1 << 23;
-/// Floats of the weight-row sums per chunk on the fused path (4 MiB, so that they are still in
-/// cache when the GEMM reads them).
-const FUSED_CHUNK_FLOATS: usize = 1 << 23;
 
 /// How the convolution weight is parametrised (reference §3.4; derivation in `tables`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -203,7 +200,7 @@ impl KpConvInterSo3 {
         let weight = self.weights.val().reshape([rows * cin, cout]);
         let x = crate::host::host_data(x);
         let x = crate::host::values(&x);
-        let chunk = (FUSED_CHUNK_FLOATS / (NUM_ANCHORS * rows * cin)).max(1);
+        let chunk = (CHUNK_FLOATS / (NUM_ANCHORS * rows * cin)).max(1);
         let outputs = (0..geometry.num_queries)
             .step_by(chunk)
             .map(|start| {

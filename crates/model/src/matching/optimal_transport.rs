@@ -126,17 +126,18 @@ impl LearnableLogOptimalTransport {
         // Log-domain Sinkhorn iterations, starting from u = v = 0.
         if crate::host::enabled(&padded) {
             let shape = [batch, num_rows + 1, num_cols + 1];
-            use crate::host::{host_data, values, values_mut};
-            let mut z = host_data(padded);
-            sinkhorn_fused(
-                values_mut(&mut z),
-                values(&host_data(log_mu)),
-                values(&host_data(log_nu)),
-                values(&host_data(norm)),
-                shape,
-                self.num_iterations,
-            );
-            return Tensor::from_data(z, &device);
+            use crate::host::{host_data, values};
+            let (log_mu, log_nu, norm) = (host_data(log_mu), host_data(log_nu), host_data(norm));
+            return crate::host::in_place(padded, |z| {
+                sinkhorn_fused(
+                    z,
+                    values(&log_mu),
+                    values(&log_nu),
+                    values(&norm),
+                    shape,
+                    self.num_iterations,
+                );
+            });
         }
         let log_mu = log_mu.reshape([batch, num_rows + 1, 1]);
         let log_nu = log_nu.reshape([batch, 1, num_cols + 1]);

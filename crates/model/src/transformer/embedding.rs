@@ -288,10 +288,9 @@ impl Table {
     }
 }
 
-/// The two grid rows of width `d` around a bracket and the weight of the upper one.
-fn rows_at(rows: &[f32], d: usize, (i, t): (usize, f32)) -> (&[f32], &[f32], f32) {
-    let (lo, hi) = rows[i * d..(i + 2) * d].split_at(d);
-    (lo, hi, t)
+/// Grid rows `i` and `i + 1` of a row-major table of width `d`.
+fn rows_at(rows: &[f32], d: usize, i: usize) -> (&[f32], &[f32]) {
+    rows[i * d..(i + 2) * d].split_at(d)
 }
 
 /// The fused-kernel path of the embedding (see [`crate::host`]): `E[n, m] = T_d(d[n, m]) +
@@ -324,7 +323,8 @@ fn embed_fused(
         || vec![0.0f32; d],
         |reduced, (pair, e)| {
             for j in 0..k {
-                let (lo, hi, t) = rows_at(angle_rows, d, angle.bracket(a_idx[pair * k + j]));
+                let (i, t) = angle.bracket(a_idx[pair * k + j]);
+                let (lo, hi) = rows_at(angle_rows, d, i);
                 let values = lo.iter().zip(hi).map(|(&l, &h)| l + (h - l) * t);
                 match (j, reduction) {
                     (0, _) => reduced.iter_mut().zip(values).for_each(|(r, v)| *r = v),
@@ -339,7 +339,8 @@ fn embed_fused(
                     }
                 }
             }
-            let (lo, hi, t) = rows_at(distance_rows, d, distance.bracket(d_idx[pair]));
+            let (i, t) = distance.bracket(d_idx[pair]);
+            let (lo, hi) = rows_at(distance_rows, d, i);
             for (((o, &l), &h), &r) in e.iter_mut().zip(lo).zip(hi).zip(reduced.iter()) {
                 *o = (l + (h - l) * t) + r * scale;
             }
