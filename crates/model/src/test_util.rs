@@ -7,7 +7,7 @@
 
 use std::path::{Path, PathBuf};
 
-use burn::module::Module;
+use burn::module::{Module, ModuleMapper, Param};
 use burn::store::ModuleSnapshot;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use safetensors::{Dtype, SafeTensors};
@@ -16,6 +16,49 @@ use crate::ModelError;
 use crate::backbone::{BackboneInput, NeighborIndices};
 use crate::se3et::StackedPyramid;
 use crate::weights::{LoadReport, load_module_from_bytes};
+
+/// Uniform values in [-1, 1) from a SplitMix64 stream seeded by `seed`.
+pub fn uniform_values(count: usize, seed: u64) -> Vec<f64> {
+    let mut state = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0xD1B5_4A32_D192_ED03;
+    (0..count)
+        .map(|_| {
+            state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+            let mut z = state;
+            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+            z ^= z >> 31;
+            (z >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
+        })
+        .collect()
+}
+
+/// Replaces every float parameter of a module with deterministic values, in the parameter's
+/// dtype: matrices `U(-1, 1)/√fan_in`, vectors `1 + 0.2 U(-1, 1)` (gains and biases alike). The
+/// k-th parameter visited draws from [`uniform_values`] with seed `(seed + k) · stride`.
+#[derive(Debug, Clone, Copy)]
+pub struct DeterministicParams {
+    /// The seed, incremented before each parameter.
+    pub seed: u64,
+    /// The multiplier that spreads consecutive parameters' seeds apart.
+    pub stride: u64,
+}
+
+impl ModuleMapper for DeterministicParams {
+    fn map_float<const R: usize>(&mut self, param: Param<Tensor<R>>) -> Param<Tensor<R>> {
+        let value = param.val();
+        let dims = value.dims();
+        self.seed += 1;
+        let raw = uniform_values(dims.iter().product(), self.seed * self.stride);
+        let data: Vec<f64> = if R == 1 {
+            raw.iter().map(|v| 1.0 + 0.2 * v).collect()
+        } else {
+            let scale = 1.0 / (dims[0] as f64).sqrt();
+            raw.iter().map(|v| v * scale).collect()
+        };
+        let data = TensorData::new(data, dims).convert_dtype(value.dtype());
+        Param::from_tensor(Tensor::from_data(data, &value.device()))
+    }
+}
 
 /// The `num` points of a demo cloud (`data/demo/<name>`, shipped with the repo) nearest its
 /// centroid, in file order: a compact real crop.

@@ -10,9 +10,9 @@
 //! Weights are deterministic pseudo-random values (not burn's RNG), so the tests are
 //! reproducible.
 
-use burn::module::{Module, ModuleMapper, Param};
+use burn::module::Module;
 use burn::tensor::{Device, Int, Tensor, TensorData};
-use se3et_model::test_util::tensor_values;
+use se3et_model::test_util::{DeterministicParams, tensor_values, uniform_values};
 use se3et_model::transformer::anchors::AnchorTables;
 use se3et_model::transformer::attention::{
     RotCompressOutput, TransformerLayer, TransformerLayerConfig, align_by_rotation_weights,
@@ -30,18 +30,10 @@ fn device() -> Device {
     Device::flex()
 }
 
-/// Uniform values in [-1, 1) from a SplitMix64 stream.
 fn values(count: usize, seed: u64) -> Vec<f32> {
-    let mut state = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0xD1B5_4A32_D192_ED03;
-    (0..count)
-        .map(|_| {
-            state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-            let mut z = state;
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            z ^= z >> 31;
-            ((z >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0) as f32
-        })
+    uniform_values(count, seed)
+        .into_iter()
+        .map(|v| v as f32)
         .collect()
 }
 
@@ -50,31 +42,8 @@ fn tensor<const R: usize>(shape: [usize; R], seed: u64) -> Tensor<R> {
     Tensor::from_data(TensorData::new(values(count, seed), shape), &device())
 }
 
-/// Replaces every float parameter with deterministic values: matrices `U(-1, 1)/√fan_in`,
-/// vectors `1 + 0.2 U(-1, 1)` (LayerNorm gains and biases alike).
-struct Deterministic(u64);
-
-impl ModuleMapper for Deterministic {
-    fn map_float<const R: usize>(&mut self, param: Param<Tensor<R>>) -> Param<Tensor<R>> {
-        let value = param.val();
-        let dims = value.dims();
-        self.0 += 1;
-        let raw = values(dims.iter().product(), self.0 * 7919);
-        let data: Vec<f32> = if R == 1 {
-            raw.iter().map(|v| 1.0 + 0.2 * v).collect()
-        } else {
-            let scale = 1.0 / (dims[0] as f32).sqrt();
-            raw.iter().map(|v| v * scale).collect()
-        };
-        Param::from_tensor(Tensor::from_data(
-            TensorData::new(data, dims),
-            &value.device(),
-        ))
-    }
-}
-
 fn deterministic<M: Module>(module: M, seed: u64) -> M {
-    module.map(&mut Deterministic(seed))
+    module.map(&mut DeterministicParams { seed, stride: 7919 })
 }
 
 fn layer(kind: BlockKind, d_equiv_embed: usize, seed: u64) -> TransformerLayer {

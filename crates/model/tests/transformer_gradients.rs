@@ -3,8 +3,9 @@
 //! the fused `proj_eq` term), ICA, ACA (`sq`) and RCA (`softplus`), the gradient of
 //! `L = Σ out ⊙ R` (fixed random `R`) w.r.t. one input and one weight.
 
-use burn::module::{Module, ModuleMapper, Param};
+use burn::module::{Module, Param};
 use burn::tensor::{DType, Device, FloatDType, Tensor, TensorData};
+use se3et_model::test_util::{DeterministicParams, uniform_values};
 use se3et_model::transformer::attention::{TransformerLayer, TransformerLayerConfig};
 use se3et_model::transformer::{BlockKind, PositiveMap};
 
@@ -21,20 +22,6 @@ fn device() -> Device {
     device.autodiff()
 }
 
-fn values(count: usize, seed: u64) -> Vec<f64> {
-    let mut state = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0xD1B5_4A32_D192_ED03;
-    (0..count)
-        .map(|_| {
-            state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-            let mut z = state;
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            z ^= z >> 31;
-            (z >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
-        })
-        .collect()
-}
-
 fn tensor<const R: usize>(shape: [usize; R], data: Vec<f64>, device: &Device) -> Tensor<R> {
     Tensor::from_data(TensorData::new(data, shape), device)
 }
@@ -44,25 +31,6 @@ fn host<const R: usize>(x: &Tensor<R>) -> Vec<f64> {
         .convert::<f64>()
         .try_to_vec::<f64>()
         .expect("f64 data")
-}
-
-/// Deterministic parameters: matrices `U(-1, 1)/√fan_in`, vectors `1 + 0.2 U(-1, 1)`.
-struct Deterministic(u64);
-
-impl ModuleMapper for Deterministic {
-    fn map_float<const R: usize>(&mut self, param: Param<Tensor<R>>) -> Param<Tensor<R>> {
-        let value = param.val();
-        let dims = value.dims();
-        self.0 += 1;
-        let raw = values(dims.iter().product(), self.0 * 104_729);
-        let data: Vec<f64> = if R == 1 {
-            raw.iter().map(|v| 1.0 + 0.2 * v).collect()
-        } else {
-            let scale = 1.0 / (dims[0] as f64).sqrt();
-            raw.iter().map(|v| v * scale).collect()
-        };
-        Param::from_tensor(tensor(dims, data, &value.device()))
-    }
 }
 
 fn layer(
@@ -79,7 +47,10 @@ fn layer(
         attn_r_positive: positive,
     }
     .init(&device())
-    .map(&mut Deterministic(seed))
+    .map(&mut DeterministicParams {
+        seed,
+        stride: 104_729,
+    })
 }
 
 /// Compares analytic and central-difference gradients at a dozen spread-out entries.
@@ -111,9 +82,9 @@ fn check<const R: usize, const O: usize>(
     weight: fn(&mut TransformerLayer) -> &mut Param<Tensor<2>>,
 ) {
     let dev = device();
-    let x_values = values(x_shape.iter().product(), 7);
+    let x_values = uniform_values(x_shape.iter().product(), 7);
     let out_dims = forward(layer, tensor(x_shape, x_values.clone(), &dev)).dims();
-    let r = tensor(out_dims, values(out_dims.iter().product(), 8), &dev);
+    let r = tensor(out_dims, uniform_values(out_dims.iter().product(), 8), &dev);
     let loss = |layer: &TransformerLayer, x: Tensor<R>| (forward(layer, x) * r.clone()).sum();
 
     let x = tensor(x_shape, x_values.clone(), &dev).require_grad();
@@ -146,7 +117,7 @@ fn check<const R: usize, const O: usize>(
 fn sa_gradients_match_finite_differences() {
     let dev = device();
     let n = 5;
-    let embeddings = tensor([n, n, D], values(n * n * D, 1), &dev);
+    let embeddings = tensor([n, n, D], uniform_values(n * n * D, 1), &dev);
     let layer = layer(BlockKind::SelfAttention, 0, PositiveMap::Square, 10);
     check(
         "SA",
@@ -161,8 +132,8 @@ fn sa_gradients_match_finite_differences() {
 fn esa_with_equivariant_term_gradients_match_finite_differences() {
     let dev = device();
     let n = 4;
-    let embeddings = tensor([n, n, D], values(n * n * D, 2), &dev);
-    let equiv = tensor([6, n, n, 4], values(6 * n * n * 4, 3), &dev);
+    let embeddings = tensor([n, n, D], uniform_values(n * n * D, 2), &dev);
+    let equiv = tensor([6, n, n, 4], uniform_values(6 * n * n * 4, 3), &dev);
     let layer = layer(BlockKind::SelfEq, 4, PositiveMap::Square, 20);
     check(
         "ESA",
@@ -181,8 +152,8 @@ fn esa_with_equivariant_term_gradients_match_finite_differences() {
 fn ica_gradients_match_finite_differences() {
     let dev = device();
     let (n, m) = (4, 5);
-    let x0 = tensor([n, D], values(n * D, 4), &dev);
-    let x1 = tensor([m, D], values(m * D, 5), &dev);
+    let x0 = tensor([n, D], uniform_values(n * D, 4), &dev);
+    let x1 = tensor([m, D], uniform_values(m * D, 5), &dev);
     let layer = layer(BlockKind::Cross, 0, PositiveMap::Square, 30);
     check(
         "ICA",
@@ -201,7 +172,7 @@ fn ica_gradients_match_finite_differences() {
 fn aca_gradients_match_finite_differences() {
     let dev = device();
     let (n, m) = (3, 4);
-    let x0 = tensor([6, n, D], values(6 * n * D, 6), &dev);
+    let x0 = tensor([6, n, D], uniform_values(6 * n * D, 6), &dev);
     let layer = layer(BlockKind::CrossAnchorSoft, 0, PositiveMap::Square, 40);
     // Gradient w.r.t. the keys/values: flows through the global weights G and the softmax.
     check(
@@ -217,7 +188,7 @@ fn aca_gradients_match_finite_differences() {
 fn rca_gradients_match_finite_differences() {
     let dev = device();
     let (n, m) = (3, 4);
-    let x1 = tensor([6, m, D], values(6 * m * D, 9), &dev);
+    let x1 = tensor([6, m, D], uniform_values(6 * m * D, 9), &dev);
     let layer = layer(BlockKind::CrossRotationSoft, 0, PositiveMap::Softplus, 50);
     check(
         "RCA",
