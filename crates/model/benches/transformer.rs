@@ -16,18 +16,11 @@ use common::{median, peak_rss_mib, reset_peak_rss};
 
 const RUNS: usize = 3;
 
-/// Deterministic values in [-1, 1) (SplitMix64).
+/// Deterministic values in [-1, 1).
 fn values(count: usize, seed: u64) -> Vec<f32> {
-    let mut state = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15);
-    (0..count)
-        .map(|_| {
-            state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-            let mut z = state;
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            z ^= z >> 31;
-            ((z >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0) as f32
-        })
+    se3et_model::test_util::uniform_values(count, seed)
+        .into_iter()
+        .map(|v| v as f32)
         .collect()
 }
 
