@@ -4,11 +4,18 @@
 //! arithmetic on burn's Flex CPU backend (each op is a separate pass over memory, the neighbour
 //! gather of a stage-0 convolution alone is ~1 GB). For inference on Flex the hot spots therefore
 //! run as fused Rust kernels over the tensors' host buffers ([`crate::backbone::host`],
-//! the embedding's table lookup); GEMMs stay in burn. Everywhere else (autodiff devices, GPU
-//! backends, `f64`) the same functions run as composed burn ops, which is the differentiable
-//! definition; tests check that both paths agree.
+//! the embedding's table lookup), with their GEMMs by faer straight into the output buffer
+//! (burn's CPU matmul zero-fills a buffer and copies it once more to align it before it writes
+//! the product). Everywhere else (autodiff devices, GPU backends, `f64`) the same functions run
+//! as composed burn ops, which is the differentiable definition; tests check that both paths
+//! agree.
 
+use burn::backend::Flex;
+use burn::backend::flex::FlexTensor;
+use burn::nn::Linear;
 use burn::tensor::{DType, Device, Tensor, TensorData};
+use faer::linalg::matmul::matmul;
+use faer::{Accum, MatMut, MatRef, Par};
 
 /// Whether `tensor` takes the fused-kernel path: an `f32` tensor on the Flex device without
 /// autodiff.
@@ -61,4 +68,92 @@ pub(crate) fn from_host<const D: usize>(
     device: &Device,
 ) -> Tensor<D> {
     Tensor::from_data(TensorData::new(values, shape), device)
+}
+
+/// A read-only view of the `f32` host buffer of a Flex tensor. It shares the buffer, so unlike
+/// [`host_data`] it copies nothing when other handles hold it too (only a strided tensor is
+/// made contiguous first).
+pub(crate) struct HostView(FlexTensor);
+
+impl HostView {
+    /// Views `tensor` (callers check [`enabled`] first).
+    ///
+    /// # Panics
+    /// If `tensor` is not on the Flex device.
+    pub(crate) fn new<const D: usize>(tensor: &Tensor<D>) -> Self {
+        let primitive = tensor
+            .clone()
+            .try_into_primitive::<Flex>()
+            .expect("the fused path runs on Flex tensors");
+        if primitive.is_contiguous() && primitive.layout().start_offset() == 0 {
+            Self(primitive)
+        } else {
+            Self(primitive.to_contiguous())
+        }
+    }
+
+    /// The values, row-major.
+    pub(crate) fn values(&self) -> &[f32] {
+        &self.0.storage::<f32>()[..self.0.layout().num_elements()]
+    }
+}
+
+/// `out = a · b` (with `accumulate`: `out += a · b`) for row-major `a: (m, k)`, `b: (k, n)` and
+/// `out: (m, n)`. `parallel` splits one large product over the rayon pool; inside a rayon task
+/// pass `false`.
+pub(crate) fn gemm(
+    out: &mut [f32],
+    a: &[f32],
+    b: &[f32],
+    [m, k, n]: [usize; 3],
+    accumulate: bool,
+    parallel: bool,
+) {
+    matmul(
+        MatMut::from_row_major_slice_mut(out, m, n),
+        if accumulate {
+            Accum::Add
+        } else {
+            Accum::Replace
+        },
+        MatRef::from_row_major_slice(a, m, k),
+        MatRef::from_row_major_slice(b, k, n),
+        1.0f32,
+        if parallel { Par::rayon(0) } else { Par::Seq },
+    );
+}
+
+/// Products below this many multiply-adds run on one thread.
+const PARALLEL_GEMM_WORK: usize = 1 << 22;
+
+/// `layer(x)` over the last axis: on the fused path one GEMM on the bias-initialised output,
+/// else burn's `Linear::forward`.
+///
+/// # Shapes
+/// `x`: `[..., in]` -> `[..., out]`.
+pub fn linear<const D: usize>(layer: &Linear, x: Tensor<D>) -> Tensor<D> {
+    if !enabled(&x) {
+        return layer.forward(x);
+    }
+    let device = x.device();
+    let mut dims = x.dims();
+    let [cin, cout] = layer.weight.dims();
+    let rows = dims[..D - 1].iter().product::<usize>();
+    let input = HostView::new(&x);
+    drop(x);
+    let weight = HostView::new(&layer.weight.val());
+    let mut out = match &layer.bias {
+        Some(bias) => HostView::new(&bias.val()).values().repeat(rows),
+        None => vec![0.0; rows * cout],
+    };
+    gemm(
+        &mut out,
+        input.values(),
+        weight.values(),
+        [rows, cin, cout],
+        true,
+        rows * cin * cout >= PARALLEL_GEMM_WORK,
+    );
+    dims[D - 1] = cout;
+    from_host(out, dims, &device)
 }

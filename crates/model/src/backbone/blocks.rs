@@ -50,13 +50,16 @@ fn group_norm_rows(
 ) -> Tensor<2> {
     let [m, c] = x.dims();
     if crate::host::enabled(&x) {
-        use crate::host::{host_data, values};
-        let (weight, bias) = (host_data(params.weight.val()), host_data(params.bias.val()));
+        use crate::host::HostView;
+        let (weight, bias) = (
+            HostView::new(&params.weight.val()),
+            HostView::new(&params.bias.val()),
+        );
         return crate::host::in_place(x, |x| {
             super::host::group_norm(
                 x,
-                values(&weight),
-                values(&bias),
+                weight.values(),
+                bias.values(),
                 num_groups,
                 GROUP_NORM_EPS,
                 leaky.then_some(LEAKY_RELU_SLOPE as f32),
@@ -161,7 +164,7 @@ impl UnaryBlockEpn {
     /// # Shapes
     /// `x`: `(N, A, Cin)` -> `(N, A, Cout)`.
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        let y = self.mlp.forward(x);
+        let y = crate::host::linear(&self.mlp, x);
         if self.no_relu {
             self.norm.forward(y)
         } else {
@@ -263,9 +266,9 @@ impl ResnetBottleneckBlockEpn {
             None => skip,
         };
         if crate::host::enabled(&y) {
-            let shortcut = crate::host::host_data(shortcut);
+            let shortcut = crate::host::HostView::new(&shortcut);
             return crate::host::in_place(y, |y| {
-                super::host::add_leaky(y, crate::host::values(&shortcut), LEAKY_RELU_SLOPE as f32);
+                super::host::add_leaky(y, shortcut.values(), LEAKY_RELU_SLOPE as f32);
             });
         }
         leaky_relu(y + shortcut)
@@ -281,11 +284,8 @@ pub fn max_pool(x: Tensor<3>, geometry: &ConvGeometry) -> Tensor<3> {
     let [s, a, c] = x.dims();
     if crate::host::enabled(&x) {
         let device = x.device();
-        let pooled = super::host::max_pool(
-            crate::host::values(&crate::host::host_data(x)),
-            a * c,
-            geometry,
-        );
+        let pooled =
+            super::host::max_pool(crate::host::HostView::new(&x).values(), a * c, geometry);
         return crate::host::from_host(pooled, [geometry.num_queries, a, c], &device);
     }
     let n = geometry.num_neighbors;
@@ -353,7 +353,8 @@ impl UnaryBlock {
     /// # Shapes
     /// `x`: `(N, Cin)` -> `(N, Cout)`.
     pub fn forward(&self, x: Tensor<2>) -> Tensor<2> {
-        self.norm.forward_invariant(self.mlp.forward(x), true)
+        self.norm
+            .forward_invariant(crate::host::linear(&self.mlp, x), true)
     }
 }
 
@@ -375,6 +376,6 @@ impl LastUnaryBlock {
     /// # Shapes
     /// `x`: `(N, Cin)` -> `(N, Cout)`.
     pub fn forward(&self, x: Tensor<2>) -> Tensor<2> {
-        self.mlp.forward(x)
+        crate::host::linear(&self.mlp, x)
     }
 }

@@ -15,6 +15,11 @@ use super::tables::{
 /// Largest number of floats of the gathered neighbour features held at once; the queries are
 /// processed in chunks of this size so memory stays bounded on large clouds.
 pub(crate) const CHUNK_FLOATS: usize = 1 << 23;
+/// Largest weight (floats) the fused path applies per tile of queries: it stays in the L2
+/// cache beside the tile (1 MiB).
+const TILED_WEIGHT_FLOATS: usize = 1 << 18;
+/// Floats of weight-row sums per tile of queries (512 KiB).
+const TILE_FLOATS: usize = 1 << 17;
 
 /// How the convolution weight is parametrised (reference §3.4; derivation in `tables`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -187,35 +192,47 @@ impl KpConvInterSo3 {
         Tensor::cat(outputs, 0)
     }
 
-    /// The fused-kernel path of [`Self::forward`] (see [`crate::host`]): per chunk of queries,
-    /// the weight-row sums `G` of the gathered features ([`host::orbit_sums`]), then one GEMM
+    /// The fused-kernel path of [`Self::forward`] (see [`crate::host`]): the weight-row sums
+    /// `G` of the gathered features ([`host::orbit_sums`]), then the GEMM
     /// `(P · 6, rows · Cin) × (rows · Cin, Cout)` against the parameter itself; the depth is
-    /// 27 · Cin (36 · Cin for `Reference`) instead of 90 · Cin.
+    /// 27 · Cin (36 · Cin for `Reference`) instead of 90 · Cin. A weight that fits in cache is
+    /// applied per tile of queries while their `G` is still in cache
+    /// ([`host::convolve_tiled`]); a larger one per chunk of queries, by one parallel GEMM.
     ///
     /// # Shapes
     /// As [`Self::forward`].
     fn forward_fused(&self, x: Tensor<3>, geometry: &ConvGeometry) -> Tensor<3> {
         let device = x.device();
         let (cin, cout, rows) = (self.in_dim(), self.out_dim(), self.weight_rows.num_rows);
-        let weight = self.weights.val().reshape([rows * cin, cout]);
-        let x = crate::host::host_data(x);
-        let x = crate::host::values(&x);
-        let chunk = (CHUNK_FLOATS / (NUM_ANCHORS * rows * cin)).max(1);
-        let outputs = (0..geometry.num_queries)
-            .step_by(chunk)
-            .map(|start| {
-                let end = (start + chunk).min(geometry.num_queries);
-                let sums = host::orbit_sums(x, cin, geometry, &self.weight_rows, start..end);
-                let sums = crate::host::from_host(
-                    sums,
-                    [(end - start) * NUM_ANCHORS, rows * cin],
-                    &device,
+        let depth = rows * cin;
+        let weight = crate::host::HostView::new(&self.weights.val());
+        let weight = weight.values();
+        let x = crate::host::HostView::new(&x);
+        let x = x.values();
+        let queries = geometry.num_queries;
+        let out = if depth * cout <= TILED_WEIGHT_FLOATS {
+            let per_tile = (TILE_FLOATS / (NUM_ANCHORS * depth)).max(1);
+            host::convolve_tiled(x, cin, weight, geometry, &self.weight_rows, per_tile)
+        } else {
+            let mut out = vec![0.0f32; queries * NUM_ANCHORS * cout];
+            let chunk = (CHUNK_FLOATS / (NUM_ANCHORS * depth)).max(1);
+            for (i, out) in out.chunks_mut(chunk * NUM_ANCHORS * cout).enumerate() {
+                let start = i * chunk;
+                let count = out.len() / (NUM_ANCHORS * cout);
+                let sums =
+                    host::orbit_sums(x, cin, geometry, &self.weight_rows, start..start + count);
+                crate::host::gemm(
+                    out,
+                    &sums,
+                    weight,
+                    [count * NUM_ANCHORS, depth, cout],
+                    false,
+                    true,
                 );
-                sums.matmul(weight.clone())
-                    .reshape([end - start, NUM_ANCHORS, cout])
-            })
-            .collect();
-        Tensor::cat(outputs, 0)
+            }
+            out
+        };
+        crate::host::from_host(out, [queries, NUM_ANCHORS, cout], &device)
     }
 }
 

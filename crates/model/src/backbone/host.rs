@@ -14,6 +14,79 @@ const QUERIES_PER_TASK: usize = 16;
 /// result does not depend on the thread count.
 const ROWS_PER_PARTIAL: usize = 4096;
 
+/// `members[r · rows + w]`: the (kernel point, input anchor) pairs `k · 6 + a` summed into
+/// `G[r, w]` (1, 2 or 4 of them).
+fn orbit_members(rows: &WeightRows) -> Vec<Vec<usize>> {
+    let mut members = vec![Vec::new(); NUM_ANCHORS * rows.num_rows];
+    for k in 0..NUM_KERNEL_POINTS {
+        for a in 0..NUM_ANCHORS {
+            for r in 0..NUM_ANCHORS {
+                members[r * rows.num_rows + rows.row(r, k, a)].push(k * NUM_ANCHORS + a);
+            }
+        }
+    }
+    members
+}
+
+/// Per-thread buffers of [`query_sums`].
+struct QueryScratch {
+    /// `F[k, a, c]` of one query.
+    gathered: Vec<f32>,
+    /// The non-zero influences of one query: (support point, kernel point, influence).
+    nonzero: Vec<(usize, usize, f32)>,
+}
+
+impl QueryScratch {
+    fn new(cin: usize, geometry: &ConvGeometry) -> Self {
+        Self {
+            gathered: vec![0.0; NUM_KERNEL_POINTS * NUM_ANCHORS * cin],
+            nonzero: vec![(0, 0, 0.0); NUM_KERNEL_POINTS * geometry.num_neighbors],
+        }
+    }
+}
+
+/// The row sums `g = G[p]` (`(6, rows, Cin)`) of query `p`, see [`orbit_sums`].
+fn query_sums(
+    g: &mut [f32],
+    p: usize,
+    x: &[f32],
+    cin: usize,
+    geometry: &ConvGeometry,
+    members: &[Vec<usize>],
+    scratch: &mut QueryScratch,
+) {
+    let (n, width) = (geometry.num_neighbors, NUM_ANCHORS * cin);
+    let QueryScratch { gathered, nonzero } = scratch;
+    let h = &geometry.influence[p * NUM_KERNEL_POINTS * n..][..NUM_KERNEL_POINTS * n];
+    // Compact the ~30 % non-zero influences without branching on each one.
+    let mut count = 0;
+    for (j, &s) in geometry.neighbors[p * n..(p + 1) * n].iter().enumerate() {
+        for k in 0..NUM_KERNEL_POINTS {
+            let w = h[k * n + j];
+            nonzero[count] = (s, k, w);
+            count += usize::from(w != 0.0);
+        }
+    }
+    gathered.fill(0.0);
+    for &(s, k, w) in &nonzero[..count] {
+        // Sentinel neighbours have zero influence, so s is a support point.
+        let xs = &x[s * width..(s + 1) * width];
+        gathered[k * width..(k + 1) * width]
+            .iter_mut()
+            .zip(xs)
+            .for_each(|(o, &v)| *o += w * v);
+    }
+    for (gw, pairs) in g.chunks_exact_mut(cin).zip(members) {
+        let (first, rest) = pairs.split_first().expect("every row has a pair");
+        gw.copy_from_slice(&gathered[first * cin..(first + 1) * cin]);
+        for &ka in rest {
+            gw.iter_mut()
+                .zip(&gathered[ka * cin..(ka + 1) * cin])
+                .for_each(|(o, &v)| *o += v);
+        }
+    }
+}
+
 /// The row sums `G[p, r, w, c] = Σ_{(k, a): w(r, k, a) = w} F[p, k, a, c]` of the gathered,
 /// influence-weighted features `F[p, k, a, c] = Σ_j h[p, k, j] x[nb[p, j], a, c]`, for the
 /// queries `queries` (sentinel neighbours contribute nothing). Contracting `G` with the
@@ -30,60 +103,64 @@ pub fn orbit_sums(
     rows: &WeightRows,
     queries: std::ops::Range<usize>,
 ) -> Vec<f32> {
-    let (n, width) = (geometry.num_neighbors, NUM_ANCHORS * cin);
+    let members = orbit_members(rows);
     let out_width = NUM_ANCHORS * rows.num_rows * cin;
-    // members[r · rows + w]: the (k, a) pairs summed into G[r, w] (1, 2 or 4 of them).
-    let mut members = vec![Vec::new(); NUM_ANCHORS * rows.num_rows];
-    for k in 0..NUM_KERNEL_POINTS {
-        for a in 0..NUM_ANCHORS {
-            for r in 0..NUM_ANCHORS {
-                members[r * rows.num_rows + rows.row(r, k, a)].push(k * NUM_ANCHORS + a);
-            }
-        }
-    }
     let mut out = vec![0.0f32; queries.len() * out_width];
     out.par_chunks_mut(QUERIES_PER_TASK * out_width)
         .enumerate()
         .for_each_init(
-            || {
-                (
-                    vec![0.0f32; NUM_KERNEL_POINTS * width],
-                    vec![(0usize, 0usize, 0.0f32); NUM_KERNEL_POINTS * n],
-                )
-            },
-            |(f, nonzero), (task, block)| {
+            || QueryScratch::new(cin, geometry),
+            |scratch, (task, block)| {
                 for (i, g) in block.chunks_mut(out_width).enumerate() {
                     let p = queries.start + task * QUERIES_PER_TASK + i;
-                    let h =
-                        &geometry.influence[p * NUM_KERNEL_POINTS * n..][..NUM_KERNEL_POINTS * n];
-                    // Compact the ~30 % non-zero influences without branching on each one.
-                    let mut count = 0;
-                    for (j, &s) in geometry.neighbors[p * n..(p + 1) * n].iter().enumerate() {
-                        for k in 0..NUM_KERNEL_POINTS {
-                            let w = h[k * n + j];
-                            nonzero[count] = (s, k, w);
-                            count += usize::from(w != 0.0);
-                        }
-                    }
-                    f.fill(0.0);
-                    for &(s, k, w) in &nonzero[..count] {
-                        // Sentinel neighbours have zero influence, so s is a support point.
-                        let xs = &x[s * width..(s + 1) * width];
-                        f[k * width..(k + 1) * width]
-                            .iter_mut()
-                            .zip(xs)
-                            .for_each(|(o, &v)| *o += w * v);
-                    }
-                    for (gw, pairs) in g.chunks_exact_mut(cin).zip(&members) {
-                        let (first, rest) = pairs.split_first().expect("every row has a pair");
-                        gw.copy_from_slice(&f[first * cin..(first + 1) * cin]);
-                        for &ka in rest {
-                            gw.iter_mut()
-                                .zip(&f[ka * cin..(ka + 1) * cin])
-                                .for_each(|(o, &v)| *o += v);
-                        }
-                    }
+                    query_sums(g, p, x, cin, geometry, &members, scratch);
                 }
+            },
+        );
+    out
+}
+
+/// The whole convolution `out[p, r] = Σ_w G[p, r, w] · W[w]` for a weight small enough to stay
+/// in cache: each rayon task computes the row sums of a few queries ([`orbit_sums`]) into a
+/// cache-sized tile and multiplies it straight into its rows of the output.
+///
+/// # Shapes
+/// - `x`: `(S, 6, Cin)`, `weight`: `(rows · Cin, Cout)`, both row-major;
+/// - returns `(P, 6, Cout)` row-major.
+pub fn convolve_tiled(
+    x: &[f32],
+    cin: usize,
+    weight: &[f32],
+    geometry: &ConvGeometry,
+    rows: &WeightRows,
+    queries_per_tile: usize,
+) -> Vec<f32> {
+    let members = orbit_members(rows);
+    let depth = rows.num_rows * cin;
+    let cout = weight.len() / depth;
+    let mut out = vec![0.0f32; geometry.num_queries * NUM_ANCHORS * cout];
+    out.par_chunks_mut(queries_per_tile * NUM_ANCHORS * cout)
+        .enumerate()
+        .for_each_init(
+            || {
+                let sums = vec![0.0f32; queries_per_tile * NUM_ANCHORS * depth];
+                (sums, QueryScratch::new(cin, geometry))
+            },
+            |(sums, scratch), (tile, out)| {
+                let count = out.len() / (NUM_ANCHORS * cout);
+                let sums = &mut sums[..count * NUM_ANCHORS * depth];
+                for (i, g) in sums.chunks_exact_mut(NUM_ANCHORS * depth).enumerate() {
+                    let p = tile * queries_per_tile + i;
+                    query_sums(g, p, x, cin, geometry, &members, scratch);
+                }
+                crate::host::gemm(
+                    out,
+                    sums,
+                    weight,
+                    [count * NUM_ANCHORS, depth, cout],
+                    false,
+                    false,
+                );
             },
         );
     out
