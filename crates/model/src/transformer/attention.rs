@@ -21,6 +21,7 @@
 //! `proj_p(E)` and `proj_eq(EQ)` of the official code are never materialised:
 //! `q·(W e + b) = (Wᵀq)·e + q·b`.
 
+use crate::host::linear;
 use burn::module::Module;
 use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::tensor::activation::{relu, softmax, softplus};
@@ -55,7 +56,7 @@ impl AttentionOutput {
     /// # Shapes
     /// - input and output: `[..., d]`
     pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
-        let hidden = self.squeeze.forward(relu(self.expand.forward(x.clone())));
+        let hidden = linear(&self.squeeze, relu(linear(&self.expand, x.clone())));
         self.norm.forward(x + hidden)
     }
 }
@@ -91,7 +92,7 @@ impl RotCompressOutput {
         let [a, n, d] = x.dims();
         let max = x.clone().max_dim(0).reshape([n, d]);
         let flat = x.permute([1, 0, 2]).reshape([n, a * d]);
-        let hidden = self.squeeze.forward(relu(self.expand.forward(flat)));
+        let hidden = linear(&self.squeeze, relu(linear(&self.expand, flat)));
         self.norm.forward(max + hidden)
     }
 }
@@ -244,7 +245,7 @@ impl TransformerLayer {
         let y = self
             .attention
             .norm
-            .forward(x + self.attention.linear.forward(hidden));
+            .forward(x + linear(&self.attention.linear, hidden));
         self.output.forward(y)
     }
 
@@ -315,9 +316,9 @@ impl TransformerLayer {
     ) -> (Tensor<3>, Tensor<4>) {
         let projections = self.projections();
         let h = projections.num_heads;
-        let q = split_heads(projections.proj_q.forward(x.clone()), h);
-        let k = split_heads(projections.proj_k.forward(x.clone()), h);
-        let v = split_heads(projections.proj_v.forward(x), h);
+        let q = split_heads(linear(&projections.proj_q, x.clone()), h);
+        let k = split_heads(linear(&projections.proj_k, x.clone()), h);
+        let v = split_heads(linear(&projections.proj_v, x), h);
         let probabilities = softmax(self.rpe_scores(q, k, embeddings, equiv), 3);
         let hidden = merge_heads(probabilities.clone().matmul(v));
         (hidden, probabilities)
@@ -368,8 +369,8 @@ impl TransformerLayer {
         let [n, d] = x0.dims();
         let [m, _] = x1.dims();
         let c = d / h;
-        let q = split_heads(projections.proj_q.forward(x0).reshape([1, n, d]), h);
-        let k = split_heads(projections.proj_k.forward(x1).reshape([1, m, d]), h);
+        let q = split_heads(linear(&projections.proj_q, x0).reshape([1, n, d]), h);
+        let k = split_heads(linear(&projections.proj_k, x1).reshape([1, m, d]), h);
         let scores = q.matmul(k.swap_dims(2, 3)) / (c as f64).sqrt();
         softmax(scores, 3).reshape([h, n, m])
     }
@@ -385,7 +386,7 @@ impl TransformerLayer {
         let [n, d] = x0.dims();
         let [m, _] = x1.dims();
         let probabilities = self.cross_probabilities(x0.clone(), x1.clone());
-        let v = split_heads(projections.proj_v.forward(x1).reshape([1, m, d]), h);
+        let v = split_heads(linear(&projections.proj_v, x1).reshape([1, m, d]), h);
         let hidden = merge_heads(probabilities.clone().reshape([1, h, n, m]).matmul(v));
         (self.finish(x0, hidden.reshape([n, d])), probabilities)
     }
@@ -409,9 +410,7 @@ impl TransformerLayer {
         let c = d / h;
         let probabilities = self.cross_probabilities(x0.clone(), x1);
         // Anchors ride along the value channels: (H, M, A·c), one matmul for all anchors.
-        let v = projections
-            .proj_v
-            .forward(values)
+        let v = linear(&projections.proj_v, values)
             .reshape([a, m, h, c])
             .permute([2, 1, 0, 3])
             .reshape([h, m, a * c]);
@@ -442,9 +441,9 @@ impl TransformerLayer {
                 .permute([2, 0, 1, 3])
                 .reshape([h, rows * points, c])
         };
-        let q = heads_first(projections.proj_q.forward(x0), a, n);
-        let k = heads_first(projections.proj_k.forward(x1.clone()), e, m);
-        let v = heads_first(projections.proj_v.forward(x1), e, m);
+        let q = heads_first(linear(&projections.proj_q, x0), a, n);
+        let k = heads_first(linear(&projections.proj_k, x1.clone()), e, m);
+        let v = heads_first(linear(&projections.proj_v, x1), e, m);
         let scores = q.matmul(k.swap_dims(1, 2)) / (c as f64).sqrt();
         // The mean over heads comes before the non-negative map (reference §4.3 d).
         let mean_heads = scores.clone().mean_dim(0).reshape([a, n, e, m]);

@@ -13,6 +13,7 @@
 //! gradients too); the diagonal distance is an exact 0 (the official float32 `x² − 2xy + y²`
 //! leaves the square root of rounding noise there, ~1e-3).
 
+use crate::host::linear;
 use burn::module::Module;
 use burn::nn::{Linear, LinearConfig};
 use burn::tensor::{Device, Int, Tensor, TensorData};
@@ -250,7 +251,7 @@ impl Table {
         let last = (max / step).ceil() as usize + 1;
         let grid: Vec<f32> = (0..=last).map(|i| (i as f64 * step) as f32).collect();
         Self {
-            values: proj.forward(sinusoidal(&grid, div, device)),
+            values: linear(proj, sinusoidal(&grid, div, device)),
             step,
             last,
         }
@@ -440,12 +441,12 @@ impl GeometricStructureEmbedding {
             let distances = &d_idx[start * n..start * n + pairs];
             let distance = match distance_table {
                 Some(table) => table.interpolate(distances),
-                None => self.proj_d.forward(sinusoidal(distances, div, &device)),
+                None => linear(&self.proj_d, sinusoidal(distances, div, &device)),
             };
             let angles = &a_idx[start * n * k..(start * n + pairs) * k];
             let angle = match angle_table {
                 Some(table) => table.interpolate(angles),
-                None => self.proj_a.forward(sinusoidal(angles, div, &device)),
+                None => linear(&self.proj_a, sinusoidal(angles, div, &device)),
             }
             .reshape([pairs, k, d]);
             let angle = match self.config.reduction_a {

@@ -16,6 +16,7 @@ pub mod anchors;
 pub mod attention;
 pub mod embedding;
 
+use crate::host::linear;
 use burn::module::Module;
 use burn::nn::{Linear, LinearConfig};
 use burn::tensor::{Device, Tensor};
@@ -648,8 +649,8 @@ impl GeometricTransformer {
 
         // (N, A, C_in) → (A, N, C_in) → (A, N, d)
         let mut state = State::Equivariant(
-            self.in_proj.forward(input.ref_feats.swap_dims(0, 1)),
-            self.in_proj.forward(input.src_feats.swap_dims(0, 1)),
+            linear(&self.in_proj, input.ref_feats.swap_dims(0, 1)),
+            linear(&self.in_proj, input.src_feats.swap_dims(0, 1)),
         );
         let mut blocks = Vec::with_capacity(self.steps.len());
         for ((step, layer), &kind) in self
@@ -799,8 +800,8 @@ impl GeometricTransformer {
             }
         };
         Ok(TransformerOutput {
-            ref_feats: self.out_proj.forward(f0),
-            src_feats: self.out_proj.forward(f1),
+            ref_feats: linear(&self.out_proj, f0),
+            src_feats: linear(&self.out_proj, f1),
             blocks,
         })
     }
