@@ -157,3 +157,67 @@ pub fn linear<const D: usize>(layer: &Linear, x: Tensor<D>) -> Tensor<D> {
     dims[D - 1] = cout;
     from_host(out, dims, &device)
 }
+
+/// `e^x` in `f32` from arithmetic only, so that loops over it vectorise (libm's `expf` is one
+/// call per element): `2^n · p(r)` with `n = round(x / ln 2)`, `r = x − n ln 2` (ln 2 in two
+/// parts) and the degree-7 Taylor polynomial `p` on `|r| ≤ ln 2 / 2` (truncation < 4e-9).
+/// Within a few ulp of `f32::exp` for `x ≤ 88`; 0 below −87.33, where `f32` has no normal
+/// result.
+#[inline(always)]
+pub fn exp(x: f32) -> f32 {
+    const LOG2_E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_145_75;
+    const LN2_LO: f32 = 1.428_606_8e-6;
+    // Adding and subtracting 1.5 · 2^23 rounds to the nearest integer.
+    const ROUND: f32 = 12_582_912.0;
+    const LOWEST: f32 = -87.33;
+    let clamped = x.clamp(LOWEST, 88.0);
+    let shifted = clamped * LOG2_E + ROUND;
+    let n = shifted - ROUND;
+    let r = (clamped - n * LN2_HI) - n * LN2_LO;
+    let mut p = 1.0 / 5040.0;
+    for c in [
+        1.0 / 720.0,
+        1.0 / 120.0,
+        1.0 / 24.0,
+        1.0 / 6.0,
+        0.5,
+        1.0,
+        1.0,
+    ] {
+        p = p * r + c;
+    }
+    // The low mantissa bits of `shifted` hold n (two's complement), so 2^n needs no float to
+    // int conversion (whose saturating semantics do not vectorise).
+    let n_bits = shifted.to_bits().wrapping_sub(ROUND.to_bits());
+    let scale = f32::from_bits(n_bits.wrapping_add(127) << 23);
+    if x < LOWEST { 0.0 } else { p * scale }
+}
+
+/// Lanes of the vectorised reductions below.
+const LANES: usize = 16;
+
+/// Softmax over the last axis: in place with [`exp`] on the fused path, else burn's.
+///
+/// # Shapes
+/// `x`: `[..., n]` -> `[..., n]`.
+pub fn softmax_last<const D: usize>(x: Tensor<D>) -> Tensor<D> {
+    if !enabled(&x) {
+        return burn::tensor::activation::softmax(x, D - 1);
+    }
+    let n = x.dims()[D - 1];
+    in_place(x, |values| {
+        use rayon::prelude::*;
+        values.par_chunks_mut(n).for_each(|row| {
+            let max = row.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+            row.iter_mut().for_each(|v| *v = exp(*v - max));
+            let split = n - n % LANES;
+            let mut sums = [0.0f32; LANES];
+            for chunk in row[..split].chunks_exact(LANES) {
+                sums.iter_mut().zip(chunk).for_each(|(s, &v)| *s += v);
+            }
+            let inverse = 1.0 / (sums.iter().sum::<f32>() + row[split..].iter().sum::<f32>());
+            row.iter_mut().for_each(|v| *v *= inverse);
+        });
+    })
+}

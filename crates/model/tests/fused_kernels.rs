@@ -150,3 +150,38 @@ fn fused_max_pool_pads_with_zero_like_the_composed_ops() {
     assert!(a[24..48].iter().all(|&v| v == 0.0));
     assert!(a[..24].iter().all(|&v| v < 0.0));
 }
+
+#[test]
+fn vectorisable_exp_is_within_a_few_ulp_of_f64_exp() {
+    let (lo, hi, steps) = (-87.0f64, 88.0f64, 1_000_000);
+    let mut worst = 0.0f64;
+    for i in 0..=steps {
+        let x = (lo + (hi - lo) * f64::from(i) / f64::from(steps)) as f32;
+        let exact = f64::from(x).exp();
+        worst = worst.max((f64::from(host::exp(x)) - exact).abs() / exact);
+    }
+    // 4 ulp of f32 is 4.8e-7.
+    assert!(worst <= 4.8e-7, "max relative error {worst:e}");
+    assert_eq!(host::exp(0.0), 1.0);
+    // Masked Sinkhorn entries are -1e12: their weight must be exactly zero.
+    for x in [-87.4f32, -1e12, f32::NEG_INFINITY] {
+        assert_eq!(host::exp(x), 0.0, "exp({x})");
+    }
+}
+
+#[test]
+fn fused_softmax_matches_the_composed_op() {
+    // Rows of 70 (not a multiple of the 16 summation lanes) with a wide range of logits.
+    let logits = random([3, 5, 70], 23);
+    let run = |device: &Device| {
+        let x = Tensor::<3>::from_data(logits.clone(), device) * 30.0;
+        tensor_values(&host::softmax_last(x))
+    };
+    let (a, b) = (run(&fused()), run(&composed()));
+    let error = relative_error(&a, &b);
+    assert!(error <= 1e-6, "relative error {error:e}");
+    for row in a.chunks_exact(70) {
+        let sum: f32 = row.iter().sum();
+        assert!((sum - 1.0).abs() <= 1e-6, "row sums to {sum}");
+    }
+}

@@ -153,7 +153,9 @@ impl LearnableLogOptimalTransport {
 
 /// The fused-kernel path of the Sinkhorn loop (see [`crate::host`]): the iterations of
 /// [`LearnableLogOptimalTransport::forward`] per batch entry, on a matrix that stays in cache,
-/// with the same max-shifted log-sum-exp; `z` becomes `z + u + v - norm`.
+/// with the same max-shifted log-sum-exp; `z` becomes `z + u + v - norm`. Both updates run
+/// along the rows of `z` or of its transpose, element-wise over the other axis, so that they
+/// vectorise.
 ///
 /// # Shapes
 /// - `z`: `[B, R, C]` row-major, `log_mu`: `[B, R]`, `log_nu`: `[B, C]`, `norm`: `[B]`.
@@ -170,37 +172,18 @@ fn sinkhorn_fused(
         .enumerate()
         .for_each(|(b, z)| {
             let (mu, nu) = (&log_mu[b * rows..][..rows], &log_nu[b * cols..][..cols]);
+            let mut z_t = vec![0.0f32; rows * cols];
+            for (i, row) in z.chunks_exact(cols).enumerate() {
+                for (j, &x) in row.iter().enumerate() {
+                    z_t[j * rows + i] = x;
+                }
+            }
             let mut u = vec![0.0f32; rows];
             let mut v = vec![0.0f32; cols];
-            let (mut col_max, mut col_sum) = (vec![0.0f32; cols], vec![0.0f32; cols]);
+            let mut scratch = (vec![0.0f32; rows.max(cols)], vec![0.0f32; rows.max(cols)]);
             for _ in 0..num_iterations {
-                for ((row, ui), &m) in z.chunks_exact(cols).zip(&mut u).zip(mu) {
-                    let max = row
-                        .iter()
-                        .zip(&v)
-                        .fold(f32::NEG_INFINITY, |acc, (&x, &vj)| acc.max(x + vj));
-                    let sum: f32 = row
-                        .iter()
-                        .zip(&v)
-                        .map(|(&x, &vj)| (x + vj - max).exp())
-                        .sum();
-                    *ui = m - (sum.ln() + max);
-                }
-                col_max.fill(f32::NEG_INFINITY);
-                for (row, &ui) in z.chunks_exact(cols).zip(&u) {
-                    for (c, &x) in col_max.iter_mut().zip(row) {
-                        *c = c.max(x + ui);
-                    }
-                }
-                col_sum.fill(0.0);
-                for (row, &ui) in z.chunks_exact(cols).zip(&u) {
-                    for ((s, &x), &c) in col_sum.iter_mut().zip(row).zip(&col_max) {
-                        *s += (x + ui - c).exp();
-                    }
-                }
-                for (((vj, &n), &s), &c) in v.iter_mut().zip(nu).zip(&col_sum).zip(&col_max) {
-                    *vj = n - (s.ln() + c);
-                }
+                log_marginal_update(&mut u, mu, &z_t, &v, &mut scratch);
+                log_marginal_update(&mut v, nu, z, &u, &mut scratch);
             }
             for (row, &ui) in z.chunks_exact_mut(cols).zip(&u) {
                 for (x, &vj) in row.iter_mut().zip(&v) {
@@ -208,6 +191,39 @@ fn sinkhorn_fused(
                 }
             }
         });
+}
+
+/// `out[i] = target[i] − log Σ_k exp(matrix[k, i] + shift[k])`, with the log-sum-exp shifted
+/// by its maximum; `matrix` is `(len(shift), len(out))` row-major.
+fn log_marginal_update(
+    out: &mut [f32],
+    target: &[f32],
+    matrix: &[f32],
+    shift: &[f32],
+    (maxes, sums): &mut (Vec<f32>, Vec<f32>),
+) {
+    let n = out.len();
+    let (maxes, sums) = (&mut maxes[..n], &mut sums[..n]);
+    maxes.fill(f32::NEG_INFINITY);
+    for (row, &s) in matrix.chunks_exact(n).zip(shift) {
+        for (m, &x) in maxes.iter_mut().zip(row) {
+            *m = m.max(x + s);
+        }
+    }
+    sums.fill(0.0);
+    for (row, &s) in matrix.chunks_exact(n).zip(shift) {
+        for ((sum, &x), &m) in sums.iter_mut().zip(row).zip(maxes.iter()) {
+            *sum += crate::host::exp(x + s - m);
+        }
+    }
+    for (((o, &t), &sum), &m) in out
+        .iter_mut()
+        .zip(target)
+        .zip(sums.iter())
+        .zip(maxes.iter())
+    {
+        *o = t - (sum.ln() + m);
+    }
 }
 
 #[cfg(test)]

@@ -21,10 +21,10 @@
 //! `proj_p(E)` and `proj_eq(EQ)` of the official code are never materialised:
 //! `q·(W e + b) = (Wᵀq)·e + q·b`.
 
-use crate::host::linear;
+use crate::host::{linear, softmax_last};
 use burn::module::Module;
 use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
-use burn::tensor::activation::{relu, softmax, softplus};
+use burn::tensor::activation::{relu, softplus};
 use burn::tensor::{Device, Tensor, TensorData};
 
 use super::anchors::AnchorTables;
@@ -319,7 +319,7 @@ impl TransformerLayer {
         let q = split_heads(linear(&projections.proj_q, x.clone()), h);
         let k = split_heads(linear(&projections.proj_k, x.clone()), h);
         let v = split_heads(linear(&projections.proj_v, x), h);
-        let probabilities = softmax(self.rpe_scores(q, k, embeddings, equiv), 3);
+        let probabilities = softmax_last(self.rpe_scores(q, k, embeddings, equiv));
         let hidden = merge_heads(probabilities.clone().matmul(v));
         (hidden, probabilities)
     }
@@ -372,7 +372,7 @@ impl TransformerLayer {
         let q = split_heads(linear(&projections.proj_q, x0).reshape([1, n, d]), h);
         let k = split_heads(linear(&projections.proj_k, x1).reshape([1, m, d]), h);
         let scores = q.matmul(k.swap_dims(2, 3)) / (c as f64).sqrt();
-        softmax(scores, 3).reshape([h, n, m])
+        softmax_last(scores).reshape([h, n, m])
     }
 
     /// CA: vanilla cross-attention (reference §4.3 c).
@@ -466,7 +466,7 @@ impl TransformerLayer {
         let [_, _, c] = values.dims();
         let [_, e] = weights.dims();
         let (a, n, m) = (num_anchors, an / num_anchors, em / e);
-        let probabilities = softmax(scores.reshape([h, an, e, m]), 3).reshape([h, a, n, e, m]);
+        let probabilities = softmax_last(scores.reshape([h, an, e, m])).reshape([h, a, n, e, m]);
         let weighted = probabilities * weights.reshape([1, a, 1, e, 1]);
         weighted
             .reshape([h, an, em])
