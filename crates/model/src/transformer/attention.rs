@@ -230,6 +230,59 @@ fn query_dot_bias(q: &Tensor<4>, layer: &Linear) -> Option<Tensor<4>> {
         .map(|bias| (q.clone() * bias.val().reshape([1, h, 1, c])).sum_dim(3))
 }
 
+/// The fused-kernel path of the geometric score term `(q W_p)·E` (without the bias term; see
+/// [`crate::host`]): `qp = q W_pᵀ` per (head, anchor) by one GEMM each, then per query point `n`
+/// one GEMM `qp[n] (H·L, d) × E[n]ᵀ (d, M)`, reading `E` in place.
+///
+/// # Shapes
+/// - `q`: `(L, H, N, c)`; `proj_p` weight `(d, H·c)`; `embeddings`: `(N, M, d)`
+/// - output: `(L, H, N, M)`
+fn geometric_scores_fused(q: &Tensor<4>, proj_p: &Linear, embeddings: &Tensor<3>) -> Tensor<4> {
+    use faer::MatRef;
+    use rayon::prelude::*;
+    let [l, h, n, c] = q.dims();
+    let [_, m, d] = embeddings.dims();
+    let device = q.device();
+    let (q, weight, e) = (
+        crate::host::HostView::new(q),
+        crate::host::HostView::new(&proj_p.weight.val()),
+        crate::host::HostView::new(embeddings),
+    );
+    let (q, weight, e) = (q.values(), weight.values(), e.values());
+    // qp[h, l, n, i] = Σ_j q[l, h, n, j] W[i, h·c + j]
+    let mut qp = vec![0.0f32; h * l * n * d];
+    qp.par_chunks_mut(n * d).enumerate().for_each(|(hl, out)| {
+        let (head, anchor) = (hl / l, hl % l);
+        let q_block = &q[(anchor * h + head) * n * c..][..n * c];
+        let w_block = MatRef::from_row_major_slice_with_stride(&weight[head * c..], d, c, h * c);
+        faer::linalg::matmul::matmul(
+            faer::MatMut::from_row_major_slice_mut(out, n, d),
+            faer::Accum::Replace,
+            MatRef::from_row_major_slice(q_block, n, c),
+            w_block.transpose(),
+            1.0f32,
+            faer::Par::Seq,
+        );
+    });
+    // out[n, h, l, m] = Σ_i qp[h, l, n, i] E[n, m, i]
+    let mut out = vec![0.0f32; n * h * l * m];
+    out.par_chunks_mut(h * l * m)
+        .enumerate()
+        .for_each(|(point, out)| {
+            let lhs = MatRef::from_row_major_slice_with_stride(&qp[point * d..], h * l, d, n * d);
+            let rhs = MatRef::from_column_major_slice(&e[point * m * d..][..m * d], d, m);
+            faer::linalg::matmul::matmul(
+                faer::MatMut::from_row_major_slice_mut(out, h * l, m),
+                faer::Accum::Replace,
+                lhs,
+                rhs,
+                1.0f32,
+                faer::Par::Seq,
+            );
+        });
+    crate::host::from_host(out, [n, h, l, m], &device).permute([2, 1, 0, 3])
+}
+
 impl TransformerLayer {
     /// The block kind this layer was built for.
     pub fn kind(&self) -> BlockKind {
@@ -272,16 +325,19 @@ impl TransformerLayer {
 
         let mut scores = q.clone().matmul(k.swap_dims(2, 3));
         // q·proj_p(E) = (q W_p)·E + q·b_p, batched over the query point n.
-        let q_p = q_heads
-            .clone()
-            .matmul(per_head_weight(proj_p, h))
-            .reshape([h, l, n, d])
-            .permute([2, 1, 0, 3])
-            .reshape([n, l * h, d]);
-        let scores_p = q_p
-            .matmul(embeddings.swap_dims(1, 2))
-            .reshape([n, l, h, m])
-            .permute([1, 2, 0, 3]);
+        let scores_p = if crate::host::enabled(&q) {
+            geometric_scores_fused(&q, proj_p, &embeddings)
+        } else {
+            q_heads
+                .clone()
+                .matmul(per_head_weight(proj_p, h))
+                .reshape([h, l, n, d])
+                .permute([2, 1, 0, 3])
+                .reshape([n, l * h, d])
+                .matmul(embeddings.swap_dims(1, 2))
+                .reshape([n, l, h, m])
+                .permute([1, 2, 0, 3])
+        };
         scores = scores + scores_p;
         if let Some(bias) = query_dot_bias(&q, proj_p) {
             scores = scores + bias;
