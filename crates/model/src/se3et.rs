@@ -126,7 +126,8 @@ pub struct Se3etOutput {
     pub src_feats_c: Tensor<2>,
     /// OT log assignment with dustbin of the selected patch pairs `(P, K + 1, K + 1)`.
     pub matching_scores: Tensor<3>,
-    /// The backbone outputs (stacked ref+src, per stage).
+    /// The backbone outputs (stacked ref+src); the per-stage lists only from
+    /// [`Se3et::forward_keeping_stages`].
     pub backbone: BackboneOutput,
     /// The transformer outputs (per block).
     pub transformer: TransformerOutput,
@@ -323,13 +324,38 @@ impl Se3et {
         out
     }
 
-    /// Registers src to ref.
+    /// Registers src to ref. The per-stage backbone features are dropped once the decoder has
+    /// used them (`backbone.stage_*` and `backbone.decoder` of the output are empty), so they
+    /// do not stay in memory through the transformer; [`Self::forward_keeping_stages`] keeps
+    /// them.
     ///
     /// # Errors
     /// [`ModelError::Cloud`] if the pyramid cannot be built (empty cloud, non-finite point),
     /// [`ModelError::InvalidInput`] for inconsistent inputs, [`ModelError::Pose`] if no
     /// correspondence survives fine matching.
     pub fn forward(&self, input: Se3etInput, device: &Device) -> Result<Se3etOutput, ModelError> {
+        self.forward_with(input, device, false)
+    }
+
+    /// [`Self::forward`], with every backbone stage's equivariant and invariant features and
+    /// the decoder outputs kept in `backbone` (e.g. to check equivariance per stage).
+    ///
+    /// # Errors
+    /// As [`Self::forward`].
+    pub fn forward_keeping_stages(
+        &self,
+        input: Se3etInput,
+        device: &Device,
+    ) -> Result<Se3etOutput, ModelError> {
+        self.forward_with(input, device, true)
+    }
+
+    fn forward_with(
+        &self,
+        input: Se3etInput,
+        device: &Device,
+        keep_stages: bool,
+    ) -> Result<Se3etOutput, ModelError> {
         let config = &self.config;
         let total = Instant::now();
         let mut timings_ms = BTreeMap::new();
@@ -357,7 +383,12 @@ impl Se3et {
 
         // 2. E2PN backbone: equivariant coarse and invariant fine features (paper §IV-A, ref §3).
         let start = Instant::now();
-        let backbone = self.backbone.forward(&pyramid.input)?;
+        let mut backbone = self.backbone.forward(&pyramid.input)?;
+        if !keep_stages {
+            backbone.stage_equivariant.clear();
+            backbone.stage_invariant.clear();
+            backbone.decoder.clear();
+        }
         timings_ms.insert("backbone".to_string(), elapsed_ms(start));
 
         // 3. Superpoints (last stage) and fine points (stage 1), split ref | src (ref §2.2).

@@ -312,3 +312,28 @@ fn saved_weights_load_back_and_give_identical_outputs() {
         Err(ModelError::ShapeMismatch { .. })
     ));
 }
+
+#[test]
+fn forward_drops_the_per_stage_features_unless_asked_to_keep_them() {
+    let device = Device::flex();
+    device.seed(5);
+    let config = Se3etConfig::tiny();
+    let model = Se3et::init(&config, &device).unwrap();
+    let input = || Se3etInput::Clouds {
+        ref_points: demo_crop("ref.npy", 1500),
+        src_points: demo_crop("src.npy", 1500),
+    };
+    let lean = model.forward(input(), &device).unwrap();
+    let kept = model.forward_keeping_stages(input(), &device).unwrap();
+    assert!(lean.backbone.stage_equivariant.is_empty());
+    assert!(lean.backbone.stage_invariant.is_empty() && lean.backbone.decoder.is_empty());
+    let stages = config.backbone.num_stages;
+    assert_eq!(kept.backbone.stage_equivariant.len(), stages);
+    assert_eq!(kept.backbone.stage_invariant.len(), stages);
+    assert!(!kept.backbone.decoder.is_empty());
+    assert_eq!(lean.ref_from_src, kept.ref_from_src);
+    assert_eq!(
+        tensor_values(&lean.backbone.feats_c),
+        tensor_values(&kept.backbone.feats_c)
+    );
+}

@@ -221,7 +221,7 @@ mod imp {
         )?;
         let pyramid = StackedPyramid::from_pyramid(&pyramid, &device)?;
         let forward = |p: StackedPyramid, device: &Device| {
-            model.forward(Se3etInput::Pyramid(Box::new(p)), device)
+            model.forward_keeping_stages(Se3etInput::Pyramid(Box::new(p)), device)
         };
         let base = forward(pyramid.clone(), &device)?;
 
