@@ -19,7 +19,8 @@ use se3et_model::transformer::attention::{
 };
 use se3et_model::transformer::embedding::{EmbeddingConfig, equivariant_embedding};
 use se3et_model::transformer::{
-    AngleReduction, BlockKind, PositiveMap, TransformerConfig, TransformerInput,
+    AngleReduction, BlockKind, DEFAULT_ANGLE_TABLE_STEP, DEFAULT_DISTANCE_TABLE_STEP, PositiveMap,
+    TransformerConfig, TransformerInput,
 };
 
 const TOLERANCE: f64 = 1e-5;
@@ -328,8 +329,8 @@ fn small_config(blocks: Vec<BlockKind>, n_level_equiv: usize) -> TransformerConf
         reduction_a: AngleReduction::Max,
         n_level_equiv,
         attn_r_positive: PositiveMap::Square,
-        angle_table_step: 1e-3,
-        distance_table_step: 5e-3,
+        angle_table_step: DEFAULT_ANGLE_TABLE_STEP,
+        distance_table_step: DEFAULT_DISTANCE_TABLE_STEP,
     }
 }
 
@@ -449,8 +450,8 @@ fn geometric_embedding_is_invariant_under_the_octahedral_rotations() {
             angle_k: 3,
             reduction_a: AngleReduction::Max,
             n_level_equiv: 0,
-            angle_table_step: 1e-3,
-            distance_table_step: 5e-3,
+            angle_table_step: DEFAULT_ANGLE_TABLE_STEP,
+            distance_table_step: DEFAULT_DISTANCE_TABLE_STEP,
         }
         .init(tables.sections.clone(), &device()),
         100,
@@ -486,7 +487,7 @@ fn interpolated_embedding_matches_the_exact_one_within_float_noise() {
         )
     };
     let cloud = points(30, 111);
-    let steps = (1e-3, 5e-3);
+    let steps = (DEFAULT_ANGLE_TABLE_STEP, DEFAULT_DISTANCE_TABLE_STEP);
     let exact = build((0.0, 0.0), &device())
         .forward(&cloud)
         .unwrap()
@@ -518,24 +519,30 @@ fn a_cloud_too_wide_for_the_distance_table_is_embedded_exactly() {
                 angle_k: 3,
                 reduction_a: AngleReduction::Max,
                 n_level_equiv: 0,
-                angle_table_step: 1e-3,
+                angle_table_step: DEFAULT_ANGLE_TABLE_STEP,
                 distance_table_step: distance_step,
             }
             .init(tables.sections.clone(), &device()),
             120,
         )
     };
-    // 200 m across: 1000 distance units of sigma_d, 200,000 table rows at the default step.
+    // 200 m across: 1000 distance units of sigma_d, 20,000 table rows at the default step.
     let wide: Vec<[f32; 3]> = points(12, 121)
         .iter()
         .map(|p| p.map(|c| c * 100.0))
         .collect();
-    let tabulated = build(5e-3).forward(&wide).unwrap().embeddings;
+    let tabulated = build(DEFAULT_DISTANCE_TABLE_STEP)
+        .forward(&wide)
+        .unwrap()
+        .embeddings;
     let exact = build(0.0).forward(&wide).unwrap().embeddings;
     assert_eq!(tensor_values(&tabulated), tensor_values(&exact));
     // A room-sized cloud does use the table: the results differ in the last bits.
     let room = points(12, 121);
-    let tabulated = build(5e-3).forward(&room).unwrap().embeddings;
+    let tabulated = build(DEFAULT_DISTANCE_TABLE_STEP)
+        .forward(&room)
+        .unwrap()
+        .embeddings;
     let exact = build(0.0).forward(&room).unwrap().embeddings;
     assert_ne!(tensor_values(&tabulated), tensor_values(&exact));
     assert!(relative_error(&tabulated, &exact) <= 1e-6);

@@ -28,7 +28,7 @@ const Y0: f64 = 0.282_094_791_773_878_1;
 const Y1_FACTOR: f64 = 0.488_602_511_902_919_9;
 /// Floats per embedding chunk (about 32 MB), bounding the `(rows, N, k, d)` angle embeddings.
 const CHUNK_FLOATS: usize = 8 << 20;
-/// Most rows of an interpolation table (16 MB at d = 256); beyond, the embedding is exact.
+/// Most rows of an interpolation table (2 × 16 MB at d = 256); beyond, the embedding is exact.
 const MAX_TABLE_ROWS: usize = 1 << 14;
 
 /// Settings of [`GeometricStructureEmbedding`] (a subset of [`super::TransformerConfig`]).
@@ -47,7 +47,7 @@ pub struct EmbeddingConfig {
     /// Degrees `l < n_level_equiv` of the equivariant embedding (0: none; at most 2).
     pub n_level_equiv: usize,
     /// Step (in angle-index units, i.e. multiples of `sigma_a`) of the table from which
-    /// `proj_a(emb(a))` is linearly interpolated; 0 computes it exactly for every triplet.
+    /// `proj_a(emb(a))` is Hermite-interpolated; 0 computes it exactly for every triplet.
     /// The angle index is bounded (`[0, 180/σ_a]`), so one small table serves both clouds.
     pub angle_table_step: f64,
     /// Step (in distance-index units, multiples of `sigma_d`) of the table of
@@ -126,42 +126,41 @@ pub fn embedding_indices(
     let p: Vec<[f64; 3]> = points.iter().map(|q| q.map(f64::from)).collect();
     let sub = |a: &[f64; 3], b: &[f64; 3]| [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
     let norm = |v: &[f64; 3]| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
-    let mut distances = vec![0.0f64; n * n];
-    for i in 0..n {
-        for j in 0..n {
-            distances[i * n + j] = norm(&sub(&p[j], &p[i]));
-        }
-    }
     let factor_a = 180.0 / (sigma_a_deg * std::f64::consts::PI);
-    let mut d_idx = Vec::with_capacity(n * n);
-    let mut a_idx = Vec::with_capacity(n * n * angle_k);
-    let mut order: Vec<usize> = Vec::with_capacity(n);
-    for i in 0..n {
-        let row = &distances[i * n..(i + 1) * n];
-        d_idx.extend(row.iter().map(|&d| (d / sigma_d) as f32));
-        // k nearest neighbours, self excluded, ties by index.
-        order.clear();
-        order.extend((0..n).filter(|&j| j != i));
-        order.sort_by(|&a, &b| row[a].total_cmp(&row[b]).then(a.cmp(&b)));
-        let ref_vectors: Vec<[f64; 3]> = order[..angle_k]
-            .iter()
-            .map(|&j| sub(&p[j], &p[i]))
-            .collect();
-        for pm in &p {
-            let anchor = sub(pm, &p[i]);
-            for r in &ref_vectors {
-                let cross = [
-                    r[1] * anchor[2] - r[2] * anchor[1],
-                    r[2] * anchor[0] - r[0] * anchor[2],
-                    r[0] * anchor[1] - r[1] * anchor[0],
-                ];
-                // Summed from +0 like torch.sum, so that m = n (anchor = 0) gives atan2(0, +0) = 0
-                // rather than π from a −0 dot product.
-                let dot = (0..3).fold(0.0, |acc, i| acc + r[i] * anchor[i]);
-                a_idx.push((norm(&cross).atan2(dot) * factor_a) as f32);
+    let mut d_idx = vec![0.0f32; n * n];
+    let mut a_idx = vec![0.0f32; n * n * angle_k];
+    d_idx
+        .par_chunks_mut(n)
+        .zip(a_idx.par_chunks_mut(n * angle_k))
+        .enumerate()
+        .for_each(|(i, (d_row, a_row))| {
+            let row: Vec<f64> = p.iter().map(|pj| norm(&sub(pj, &p[i]))).collect();
+            d_row
+                .iter_mut()
+                .zip(&row)
+                .for_each(|(o, &d)| *o = (d / sigma_d) as f32);
+            // k nearest neighbours, self excluded, ties by index.
+            let mut order: Vec<usize> = (0..n).filter(|&j| j != i).collect();
+            order.sort_by(|&a, &b| row[a].total_cmp(&row[b]).then(a.cmp(&b)));
+            let ref_vectors: Vec<[f64; 3]> = order[..angle_k]
+                .iter()
+                .map(|&j| sub(&p[j], &p[i]))
+                .collect();
+            for (pm, out) in p.iter().zip(a_row.chunks_exact_mut(angle_k)) {
+                let anchor = sub(pm, &p[i]);
+                for (r, o) in ref_vectors.iter().zip(out) {
+                    let cross = [
+                        r[1] * anchor[2] - r[2] * anchor[1],
+                        r[2] * anchor[0] - r[0] * anchor[2],
+                        r[0] * anchor[1] - r[1] * anchor[0],
+                    ];
+                    // Summed from +0 like torch.sum, so that m = n (anchor = 0) gives
+                    // atan2(0, +0) = 0 rather than π from a −0 dot product.
+                    let dot = (0..3).fold(0.0, |acc, i| acc + r[i] * anchor[i]);
+                    *o = (norm(&cross).atan2(dot) * factor_a) as f32;
+                }
             }
-        }
-    }
+        });
     Ok((d_idx, a_idx))
 }
 
@@ -237,10 +236,43 @@ fn sinusoidal(indices: &[f32], div: &[f32], device: &Device) -> Tensor<2> {
     Tensor::from_data(TensorData::new(values, [indices.len(), d]), device)
 }
 
-/// `proj(emb(x))` tabulated at `x = i·step`, `i = 0..=last` (`last·step` past the largest
-/// index), linearly interpolated.
+/// `step · d/dx emb(x)` at `indices`, `(P, d)`: channel `2i` is `step · div[i] · cos(x·div[i])`,
+/// `2i + 1` is `−step · div[i] · sin(x·div[i])`.
+fn sinusoidal_slopes(indices: &[f32], div: &[f32], step: f64, device: &Device) -> Tensor<2> {
+    let d = 2 * div.len();
+    let mut values = vec![0.0f32; indices.len() * d];
+    values
+        .par_chunks_mut(d)
+        .zip(indices.par_iter())
+        .for_each(|(row, &x)| {
+            for (i, &w) in div.iter().enumerate() {
+                let omega = f64::from(x) * f64::from(w);
+                let scale = step * f64::from(w);
+                row[2 * i] = (scale * omega.cos()) as f32;
+                row[2 * i + 1] = (-scale * omega.sin()) as f32;
+            }
+        });
+    Tensor::from_data(TensorData::new(values, [indices.len(), d]), device)
+}
+
+/// The cubic Hermite weights `(h00, h10, h01, h11)` at `t ∈ [0, 1]`.
+fn hermite_weights(t: f32) -> [f32; 4] {
+    let (t2, u) = (t * t, 1.0 - t);
+    [
+        (1.0 + 2.0 * t) * u * u,
+        t * u * u,
+        t2 * (3.0 - 2.0 * t),
+        t2 * (t - 1.0),
+    ]
+}
+
+/// `f(x) = proj(emb(x))` tabulated at `x = i·step`, `i = 0..=last` (`last·step` past the
+/// largest index), with its exact slopes (`emb'` through the projection's weight), for cubic
+/// Hermite interpolation: error ≲ step⁴ / 384 · max |f⁗|.
 struct Table {
     values: Tensor<2>,
+    /// `step · f'(i·step)`.
+    slopes: Tensor<2>,
     step: f64,
     last: usize,
 }
@@ -252,46 +284,77 @@ impl Table {
         let grid: Vec<f32> = (0..=last).map(|i| (i as f64 * step) as f32).collect();
         Self {
             values: linear(proj, sinusoidal(&grid, div, device)),
+            slopes: sinusoidal_slopes(&grid, div, step, device).matmul(proj.weight.val()),
             step,
             last,
         }
     }
 
-    /// The lower grid row and the weight of the upper one, for index `x`.
+    /// The lower grid row and the position `t ∈ [0, 1]` towards the upper one, for index `x`.
     fn bracket(&self, x: f32) -> (usize, f32) {
         let position = f64::from(x) / self.step;
         let i = (position.floor().max(0.0) as usize).min(self.last - 1);
         (i, (position - i as f64) as f32)
     }
 
-    /// Linear interpolation of the table at `indices`.
+    /// Hermite interpolation of the table at `indices`.
     ///
     /// # Shapes
     /// - output: `(P, d)`
     fn interpolate(&self, indices: &[f32]) -> Tensor<2> {
         let device = self.values.device();
         let count = indices.len();
-        let (lower, weights): (Vec<i64>, Vec<f32>) = indices
+        let (lower, weights): (Vec<i64>, Vec<[f32; 4]>) = indices
             .iter()
             .map(|&x| {
                 let (i, t) = self.bracket(x);
-                (i as i64, t)
+                (i as i64, hermite_weights(t))
             })
             .unzip();
         let upper: Vec<i64> = lower.iter().map(|i| i + 1).collect();
         let index = |values: Vec<i64>| {
             Tensor::<1, Int>::from_data(TensorData::new(values, [count]), &device)
         };
-        let t = Tensor::<2>::from_data(TensorData::new(weights, [count, 1]), &device);
-        let below = self.values.clone().select(0, index(lower));
-        let above = self.values.clone().select(0, index(upper));
-        below.clone() + (above - below) * t
+        let weight = |k: usize| {
+            let column: Vec<f32> = weights.iter().map(|w| w[k]).collect();
+            Tensor::<2>::from_data(TensorData::new(column, [count, 1]), &device)
+        };
+        let (lower, upper) = (index(lower), index(upper));
+        let at = |table: &Tensor<2>, rows: &Tensor<1, Int>| table.clone().select(0, rows.clone());
+        at(&self.values, &lower) * weight(0)
+            + at(&self.slopes, &lower) * weight(1)
+            + at(&self.values, &upper) * weight(2)
+            + at(&self.slopes, &upper) * weight(3)
     }
 }
 
-/// Grid rows `i` and `i + 1` of a row-major table of width `d`.
-fn rows_at(rows: &[f32], d: usize, i: usize) -> (&[f32], &[f32]) {
-    rows[i * d..(i + 2) * d].split_at(d)
+/// A [`Table`]'s rows on the host, for the fused kernel.
+struct HostTable {
+    values: crate::host::HostView,
+    slopes: crate::host::HostView,
+    width: usize,
+}
+
+impl HostTable {
+    fn new(table: &Table) -> Self {
+        Self {
+            values: crate::host::HostView::new(&table.values),
+            slopes: crate::host::HostView::new(&table.slopes),
+            width: table.values.dims()[1],
+        }
+    }
+
+    /// The Hermite interpolant between grid rows `i` and `i + 1` at `t`, channel by channel.
+    fn interpolate(&self, i: usize, t: f32) -> impl Iterator<Item = f32> + '_ {
+        let d = self.width;
+        let (p0, p1) = self.values.values()[i * d..(i + 2) * d].split_at(d);
+        let (m0, m1) = self.slopes.values()[i * d..(i + 2) * d].split_at(d);
+        let [h00, h10, h01, h11] = hermite_weights(t);
+        p0.iter()
+            .zip(m0)
+            .zip(p1.iter().zip(m1))
+            .map(move |((&p0, &m0), (&p1, &m1))| h00 * p0 + h10 * m0 + h01 * p1 + h11 * m1)
+    }
 }
 
 /// The fused-kernel path of the embedding (see [`crate::host`]): `E[n, m] = T_d(d[n, m]) +
@@ -309,12 +372,7 @@ fn embed_fused(
     reduction: AngleReduction,
 ) -> Vec<f32> {
     let d = distance.values.dims()[1];
-    let host = |table: &Table| crate::host::host_data(table.values.clone());
-    let (distance_rows, angle_rows) = (host(distance), host(angle));
-    let (distance_rows, angle_rows) = (
-        crate::host::values(&distance_rows),
-        crate::host::values(&angle_rows),
-    );
+    let (distance_rows, angle_rows) = (HostTable::new(distance), HostTable::new(angle));
     let scale = match reduction {
         AngleReduction::Max => 1.0,
         AngleReduction::Mean => 1.0 / k as f32,
@@ -325,8 +383,7 @@ fn embed_fused(
         |reduced, (pair, e)| {
             for j in 0..k {
                 let (i, t) = angle.bracket(a_idx[pair * k + j]);
-                let (lo, hi) = rows_at(angle_rows, d, i);
-                let values = lo.iter().zip(hi).map(|(&l, &h)| l + (h - l) * t);
+                let values = angle_rows.interpolate(i, t);
                 match (j, reduction) {
                     (0, _) => reduced.iter_mut().zip(values).for_each(|(r, v)| *r = v),
                     (_, AngleReduction::Max) => {
@@ -341,9 +398,9 @@ fn embed_fused(
                 }
             }
             let (i, t) = distance.bracket(d_idx[pair]);
-            let (lo, hi) = rows_at(distance_rows, d, i);
-            for (((o, &l), &h), &r) in e.iter_mut().zip(lo).zip(hi).zip(reduced.iter()) {
-                *o = (l + (h - l) * t) + r * scale;
+            let values = distance_rows.interpolate(i, t);
+            for ((o, v), &r) in e.iter_mut().zip(values).zip(reduced.iter()) {
+                *o = v + r * scale;
             }
         },
     );

@@ -138,29 +138,30 @@ pub struct TransformerConfig {
     pub attn_r_positive: PositiveMap,
     /// Not an official key: step of the interpolation table of the angle embedding
     /// `proj_a(emb(a))`, in angle-index units (default [`DEFAULT_ANGLE_TABLE_STEP`]; 0 = exact,
-    /// one `d × d` projection per (n, m, j) triplet as officially). Interpolation error
-    /// ≲ step² / 8 · |f''| (about 1e-7 at the default), far below float32-vs-float64 noise.
+    /// one `d × d` projection per (n, m, j) triplet as officially). The table holds the values
+    /// and the exact slopes, for cubic Hermite interpolation: error ≲ step⁴ / 384 · |f⁗|
+    /// (below 1e-8 at the default), far below float32-vs-float64 noise.
     #[serde(default = "default_angle_table_step")]
     pub angle_table_step: f64,
     /// Not an official key: step of the interpolation table of the distance embedding
     /// `proj_d(emb(d))`, in distance-index units (multiples of `sigma_d`; default
-    /// [`DEFAULT_DISTANCE_TABLE_STEP`]; 0 = exact, one projection per pair as officially).
-    /// The table spans each cloud's largest distance, up to 16,384 rows; a wider cloud is
-    /// embedded exactly.
+    /// [`DEFAULT_DISTANCE_TABLE_STEP`]; 0 = exact, one projection per pair as officially),
+    /// Hermite-interpolated like the angle table. The table spans each cloud's largest
+    /// distance, up to 16,384 rows; a wider cloud is embedded exactly.
     #[serde(default = "default_distance_table_step")]
     pub distance_table_step: f64,
 }
 
 /// Default [`TransformerConfig::angle_table_step`].
-pub const DEFAULT_ANGLE_TABLE_STEP: f64 = 1e-3;
+pub const DEFAULT_ANGLE_TABLE_STEP: f64 = 0.05;
 
 fn default_angle_table_step() -> f64 {
     DEFAULT_ANGLE_TABLE_STEP
 }
 
-/// Default [`TransformerConfig::distance_table_step`] (1 mm at `sigma_d` = 0.2 m): the
-/// interpolation error is ≲ step² / 8 for the fastest frequency (1 per index unit).
-pub const DEFAULT_DISTANCE_TABLE_STEP: f64 = 5e-3;
+/// Default [`TransformerConfig::distance_table_step`] (1 cm at `sigma_d` = 0.2 m): the
+/// interpolation error is ≲ step⁴ / 384 · |f⁗|, the fastest frequency being 1 per index unit.
+pub const DEFAULT_DISTANCE_TABLE_STEP: f64 = 0.05;
 
 fn default_distance_table_step() -> f64 {
     DEFAULT_DISTANCE_TABLE_STEP
