@@ -123,15 +123,17 @@ pub(crate) fn gemm(
     );
 }
 
-/// Products below this many multiply-adds run on one thread.
-const PARALLEL_GEMM_WORK: usize = 1 << 22;
+/// Output floats per task of [`linear`]: a tile of rows whose output stays in cache while the
+/// bias is written and the product added to it (256 KiB).
+const LINEAR_TILE_FLOATS: usize = 1 << 16;
 
-/// `layer(x)` over the last axis: on the fused path one GEMM on the bias-initialised output,
-/// else burn's `Linear::forward`.
+/// `layer(x)` over the last axis: on the fused path one GEMM per tile of rows onto the
+/// bias-initialised output (see [`LINEAR_TILE_FLOATS`]), else burn's `Linear::forward`.
 ///
 /// # Shapes
 /// `x`: `[..., in]` -> `[..., out]`.
 pub fn linear<const D: usize>(layer: &Linear, x: Tensor<D>) -> Tensor<D> {
+    use rayon::prelude::*;
     if !enabled(&x) {
         return layer.forward(x);
     }
@@ -141,19 +143,28 @@ pub fn linear<const D: usize>(layer: &Linear, x: Tensor<D>) -> Tensor<D> {
     let rows = dims[..D - 1].iter().product::<usize>();
     let input = HostView::new(&x);
     drop(x);
-    let weight = HostView::new(&layer.weight.val());
-    let mut out = match &layer.bias {
-        Some(bias) => HostView::new(&bias.val()).values().repeat(rows),
-        None => vec![0.0; rows * cout],
-    };
-    gemm(
-        &mut out,
-        input.values(),
-        weight.values(),
-        [rows, cin, cout],
-        true,
-        rows * cin * cout >= PARALLEL_GEMM_WORK,
-    );
+    let (input, weight) = (input.values(), HostView::new(&layer.weight.val()));
+    let bias = layer.bias.as_ref().map(|bias| HostView::new(&bias.val()));
+    let tile_rows = (LINEAR_TILE_FLOATS / cout).max(1);
+    let mut out = vec![0.0f32; rows * cout];
+    out.par_chunks_mut(tile_rows * cout)
+        .enumerate()
+        .for_each(|(tile, out)| {
+            let count = out.len() / cout;
+            if let Some(bias) = &bias {
+                out.chunks_exact_mut(cout)
+                    .for_each(|row| row.copy_from_slice(bias.values()));
+            }
+            let start = tile * tile_rows * cin;
+            gemm(
+                out,
+                &input[start..start + count * cin],
+                weight.values(),
+                [count, cin, cout],
+                true,
+                false,
+            );
+        });
     dims[D - 1] = cout;
     from_host(out, dims, &device)
 }
