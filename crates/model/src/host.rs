@@ -232,3 +232,29 @@ pub fn softmax_last<const D: usize>(x: Tensor<D>) -> Tensor<D> {
         });
     })
 }
+
+/// Concatenation of matrices along the columns: one row-interleaving copy on the fused path,
+/// else `Tensor::cat`.
+///
+/// # Shapes
+/// `parts[i]`: `(N, C_i)` -> `(N, Σ C_i)`.
+pub fn cat_columns(parts: Vec<Tensor<2>>) -> Tensor<2> {
+    use rayon::prelude::*;
+    if !parts.iter().all(enabled) {
+        return Tensor::cat(parts, 1);
+    }
+    let device = parts[0].device();
+    let rows = parts[0].dims()[0];
+    let widths: Vec<usize> = parts.iter().map(|p| p.dims()[1]).collect();
+    let views: Vec<HostView> = parts.iter().map(HostView::new).collect();
+    let width: usize = widths.iter().sum();
+    let mut out = vec![0.0f32; rows * width];
+    out.par_chunks_mut(width).enumerate().for_each(|(r, row)| {
+        let mut start = 0;
+        for (view, &w) in views.iter().zip(&widths) {
+            row[start..start + w].copy_from_slice(&view.values()[r * w..(r + 1) * w]);
+            start += w;
+        }
+    });
+    from_host(out, [rows, width], &device)
+}

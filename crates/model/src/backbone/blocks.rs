@@ -328,7 +328,22 @@ pub fn nearest_upsample(x: Tensor<2>, nearest: Tensor<1, Int>) -> Tensor<2> {
 /// # Shapes
 /// `x`: `(N, A, C)` -> `(N, C)`.
 pub fn max_over_anchors(x: Tensor<3>) -> Tensor<2> {
-    let [n, _, c] = x.dims();
+    let [n, a, c] = x.dims();
+    if crate::host::enabled(&x) {
+        use rayon::prelude::*;
+        let device = x.device();
+        let x = crate::host::HostView::new(&x);
+        let mut out = vec![0.0f32; n * c];
+        out.par_chunks_mut(c)
+            .zip(x.values().par_chunks(a * c))
+            .for_each(|(o, anchors)| {
+                o.copy_from_slice(&anchors[..c]);
+                for anchor in anchors[c..].chunks_exact(c) {
+                    o.iter_mut().zip(anchor).for_each(|(m, &v)| *m = m.max(v));
+                }
+            });
+        return crate::host::from_host(out, [n, c], &device);
+    }
     x.max_dim(1).reshape([n, c])
 }
 

@@ -542,18 +542,23 @@ impl E2pn {
         let mut decoder = Vec::new();
         if let Some(decoder4) = &self.decoder4 {
             let up = nearest_upsample(latent, nearest(3));
-            latent = decoder4.forward(Tensor::cat(vec![up, stage_invariant[3].clone()], 1));
+            latent = decoder4.forward(crate::host::cat_columns(vec![
+                up,
+                stage_invariant[3].clone(),
+            ]));
             decoder.push(latent.clone());
         }
         let up = nearest_upsample(latent, nearest(2));
-        latent = self
-            .decoder3
-            .forward(Tensor::cat(vec![up, stage_invariant[2].clone()], 1));
+        latent = self.decoder3.forward(crate::host::cat_columns(vec![
+            up,
+            stage_invariant[2].clone(),
+        ]));
         decoder.push(latent.clone());
         let up = nearest_upsample(latent, nearest(1));
-        let feats_f = self
-            .decoder2
-            .forward(Tensor::cat(vec![up, stage_invariant[1].clone()], 1));
+        let feats_f = self.decoder2.forward(crate::host::cat_columns(vec![
+            up,
+            stage_invariant[1].clone(),
+        ]));
         decoder.push(feats_f.clone());
         decoder.reverse();
         Ok(BackboneOutput {
