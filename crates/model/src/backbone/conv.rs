@@ -20,6 +20,10 @@ pub(crate) const CHUNK_FLOATS: usize = 1 << 23;
 const TILED_WEIGHT_FLOATS: usize = 1 << 18;
 /// Floats of weight-row sums per tile of queries (512 KiB).
 const TILE_FLOATS: usize = 1 << 17;
+/// Up to this many input channels the fused path multiplies the gathered features by the
+/// expanded weight instead: for the first layer (Cin = 1) the weight-row sums are mostly
+/// loop overhead.
+const EXPANDED_MAX_IN_DIM: usize = 4;
 
 /// How the convolution weight is parametrised (reference §3.4; derivation in `tables`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -192,7 +196,9 @@ impl KpConvInterSo3 {
         Tensor::cat(outputs, 0)
     }
 
-    /// The fused-kernel path of [`Self::forward`] (see [`crate::host`]): the weight-row sums
+    /// The fused-kernel path of [`Self::forward`] (see [`crate::host`]): for a few input
+    /// channels, the gathered features times the expanded weight ([`host::convolve_expanded`]);
+    /// otherwise the weight-row sums
     /// `G` of the gathered features ([`host::orbit_sums`]), then the GEMM
     /// `(P · 6, rows · Cin) × (rows · Cin, Cout)` against the parameter itself; the depth is
     /// 27 · Cin (36 · Cin for `Reference`) instead of 90 · Cin. A weight that fits in cache is
@@ -210,7 +216,11 @@ impl KpConvInterSo3 {
         let x = crate::host::HostView::new(&x);
         let x = x.values();
         let queries = geometry.num_queries;
-        let out = if depth * cout <= TILED_WEIGHT_FLOATS {
+        let out = if cin <= EXPANDED_MAX_IN_DIM {
+            let expanded = self.weight_rows.expand(weight, cin, cout);
+            let per_tile = (TILE_FLOATS / (NUM_KERNEL_POINTS * NUM_ANCHORS * cin)).max(1);
+            host::convolve_expanded(x, cin, &expanded, geometry, per_tile)
+        } else if depth * cout <= TILED_WEIGHT_FLOATS {
             let per_tile = (TILE_FLOATS / (NUM_ANCHORS * depth)).max(1);
             host::convolve_tiled(x, cin, weight, geometry, &self.weight_rows, per_tile)
         } else {

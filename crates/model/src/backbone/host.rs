@@ -55,8 +55,30 @@ fn query_sums(
     members: &[Vec<usize>],
     scratch: &mut QueryScratch,
 ) {
-    let (n, width) = (geometry.num_neighbors, NUM_ANCHORS * cin);
     let QueryScratch { gathered, nonzero } = scratch;
+    query_gather(gathered, p, x, cin, geometry, nonzero);
+    for (gw, pairs) in g.chunks_exact_mut(cin).zip(members) {
+        let (first, rest) = pairs.split_first().expect("every row has a pair");
+        gw.copy_from_slice(&gathered[first * cin..(first + 1) * cin]);
+        for &ka in rest {
+            gw.iter_mut()
+                .zip(&gathered[ka * cin..(ka + 1) * cin])
+                .for_each(|(o, &v)| *o += v);
+        }
+    }
+}
+
+/// The gathered, influence-weighted features `f = F[p]` (`(15, 6, Cin)`) of query `p`, see
+/// [`orbit_sums`]; `nonzero` is scratch for `15 · n` entries.
+fn query_gather(
+    gathered: &mut [f32],
+    p: usize,
+    x: &[f32],
+    cin: usize,
+    geometry: &ConvGeometry,
+    nonzero: &mut [(usize, usize, f32)],
+) {
+    let (n, width) = (geometry.num_neighbors, NUM_ANCHORS * cin);
     let h = &geometry.influence[p * NUM_KERNEL_POINTS * n..][..NUM_KERNEL_POINTS * n];
     // Compact the ~30 % non-zero influences without branching on each one.
     let mut count = 0;
@@ -75,15 +97,6 @@ fn query_sums(
             .iter_mut()
             .zip(xs)
             .for_each(|(o, &v)| *o += w * v);
-    }
-    for (gw, pairs) in g.chunks_exact_mut(cin).zip(members) {
-        let (first, rest) = pairs.split_first().expect("every row has a pair");
-        gw.copy_from_slice(&gathered[first * cin..(first + 1) * cin]);
-        for &ka in rest {
-            gw.iter_mut()
-                .zip(&gathered[ka * cin..(ka + 1) * cin])
-                .for_each(|(o, &v)| *o += v);
-        }
     }
 }
 
@@ -161,6 +174,44 @@ pub fn convolve_tiled(
                     false,
                     false,
                 );
+            },
+        );
+    out
+}
+
+/// The convolution for very few input channels, where the weight-row sums cost more than
+/// they save: `out[p] = F[p] · W_g` with the expanded weight `W_g` (`(15 · 6 · Cin, 6 · Cout)`,
+/// rows `(k, a, c)`, columns `(r, d)`), per tile of queries.
+///
+/// # Shapes
+/// - `x`: `(S, 6, Cin)`, `expanded`: `(15 · 6 · Cin, 6 · Cout)`, both row-major;
+/// - returns `(P, 6, Cout)` row-major.
+pub fn convolve_expanded(
+    x: &[f32],
+    cin: usize,
+    expanded: &[f32],
+    geometry: &ConvGeometry,
+    queries_per_tile: usize,
+) -> Vec<f32> {
+    let depth = NUM_KERNEL_POINTS * NUM_ANCHORS * cin;
+    let width = expanded.len() / depth;
+    let mut out = vec![0.0f32; geometry.num_queries * width];
+    out.par_chunks_mut(queries_per_tile * width)
+        .enumerate()
+        .for_each_init(
+            || {
+                let gathered = vec![0.0f32; queries_per_tile * depth];
+                let nonzero = vec![(0, 0, 0.0); NUM_KERNEL_POINTS * geometry.num_neighbors];
+                (gathered, nonzero)
+            },
+            |(gathered, nonzero), (tile, out)| {
+                let count = out.len() / width;
+                let gathered = &mut gathered[..count * depth];
+                for (i, f) in gathered.chunks_exact_mut(depth).enumerate() {
+                    let p = tile * queries_per_tile + i;
+                    query_gather(f, p, x, cin, geometry, nonzero);
+                }
+                crate::host::gemm(out, gathered, expanded, [count, depth, width], false, false);
             },
         );
     out
