@@ -225,15 +225,17 @@ impl KpConvInterSo3 {
             host::convolve_tiled(x, cin, weight, geometry, &self.weight_rows, per_tile)
         } else {
             let mut out = vec![0.0f32; queries * NUM_ANCHORS * cout];
-            let chunk = (CHUNK_FLOATS / (NUM_ANCHORS * depth)).max(1);
+            let chunk = (CHUNK_FLOATS / (NUM_ANCHORS * depth)).clamp(1, queries);
+            let mut sums = vec![0.0f32; chunk * NUM_ANCHORS * depth];
             for (i, out) in out.chunks_mut(chunk * NUM_ANCHORS * cout).enumerate() {
                 let start = i * chunk;
                 let count = out.len() / (NUM_ANCHORS * cout);
-                let sums =
-                    host::orbit_sums(x, cin, geometry, &self.weight_rows, start..start + count);
+                let sums = &mut sums[..count * NUM_ANCHORS * depth];
+                let queries = start..start + count;
+                host::orbit_sums(sums, x, cin, geometry, &self.weight_rows, queries);
                 crate::host::gemm(
                     out,
-                    &sums,
+                    sums,
                     weight,
                     [count * NUM_ANCHORS, depth, cout],
                     false,

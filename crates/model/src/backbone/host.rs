@@ -108,17 +108,17 @@ fn query_gather(
 ///
 /// # Shapes
 /// - `x`: `(S, 6, Cin)` row-major;
-/// - returns `(len(queries), 6, rows, Cin)` row-major.
+/// - `out`: `(len(queries), 6, rows, Cin)` row-major.
 pub fn orbit_sums(
+    out: &mut [f32],
     x: &[f32],
     cin: usize,
     geometry: &ConvGeometry,
     rows: &WeightRows,
     queries: std::ops::Range<usize>,
-) -> Vec<f32> {
+) {
     let members = orbit_members(rows);
     let out_width = NUM_ANCHORS * rows.num_rows * cin;
-    let mut out = vec![0.0f32; queries.len() * out_width];
     out.par_chunks_mut(QUERIES_PER_TASK * out_width)
         .enumerate()
         .for_each_init(
@@ -130,7 +130,6 @@ pub fn orbit_sums(
                 }
             },
         );
-    out
 }
 
 /// The whole convolution `out[p, r] = Σ_w G[p, r, w] · W[w]` for a weight small enough to stay
