@@ -146,7 +146,7 @@ pub fn linear<const D: usize>(layer: &Linear, x: Tensor<D>) -> Tensor<D> {
     let (input, weight) = (input.values(), HostView::new(&layer.weight.val()));
     let bias = layer.bias.as_ref().map(|bias| HostView::new(&bias.val()));
     let tile_rows = (LINEAR_TILE_FLOATS / cout).max(1);
-    let mut out = vec![0.0f32; rows * cout];
+    let mut out = zeroed(rows * cout);
     out.par_chunks_mut(tile_rows * cout)
         .enumerate()
         .for_each(|(tile, out)| {
@@ -248,7 +248,7 @@ pub fn cat_columns(parts: Vec<Tensor<2>>) -> Tensor<2> {
     let widths: Vec<usize> = parts.iter().map(|p| p.dims()[1]).collect();
     let views: Vec<HostView> = parts.iter().map(HostView::new).collect();
     let width: usize = widths.iter().sum();
-    let mut out = vec![0.0f32; rows * width];
+    let mut out = zeroed(rows * width);
     out.par_chunks_mut(width).enumerate().for_each(|(r, row)| {
         let mut start = 0;
         for (view, &w) in views.iter().zip(&widths) {
@@ -257,4 +257,13 @@ pub fn cat_columns(parts: Vec<Tensor<2>>) -> Tensor<2> {
         }
     });
     from_host(out, [rows, width], &device)
+}
+
+/// A zeroed buffer of `len` floats, written by the rayon pool: `vec![0.0; len]` zeroes a
+/// reused large block with one thread (or leaves fresh pages to fault one task at a time).
+pub(crate) fn zeroed(len: usize) -> Vec<f32> {
+    use rayon::prelude::*;
+    let mut out = Vec::with_capacity(len);
+    out.par_extend(rayon::iter::repeat_n(0.0f32, len));
+    out
 }

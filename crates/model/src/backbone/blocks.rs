@@ -333,7 +333,7 @@ pub fn max_over_anchors(x: Tensor<3>) -> Tensor<2> {
         use rayon::prelude::*;
         let device = x.device();
         let x = crate::host::HostView::new(&x);
-        let mut out = vec![0.0f32; n * c];
+        let mut out = crate::host::zeroed(n * c);
         out.par_chunks_mut(c)
             .zip(x.values().par_chunks(a * c))
             .for_each(|(o, anchors)| {

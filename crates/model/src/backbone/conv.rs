@@ -224,9 +224,9 @@ impl KpConvInterSo3 {
             let per_tile = (TILE_FLOATS / (NUM_ANCHORS * depth)).max(1);
             host::convolve_tiled(x, cin, weight, geometry, &self.weight_rows, per_tile)
         } else {
-            let mut out = vec![0.0f32; queries * NUM_ANCHORS * cout];
+            let mut out = crate::host::zeroed(queries * NUM_ANCHORS * cout);
             let chunk = (CHUNK_FLOATS / (NUM_ANCHORS * depth)).clamp(1, queries);
-            let mut sums = vec![0.0f32; chunk * NUM_ANCHORS * depth];
+            let mut sums = crate::host::zeroed(chunk * NUM_ANCHORS * depth);
             for (i, out) in out.chunks_mut(chunk * NUM_ANCHORS * cout).enumerate() {
                 let start = i * chunk;
                 let count = out.len() / (NUM_ANCHORS * cout);

@@ -150,7 +150,7 @@ pub fn convolve_tiled(
     let members = orbit_members(rows);
     let depth = rows.num_rows * cin;
     let cout = weight.len() / depth;
-    let mut out = vec![0.0f32; geometry.num_queries * NUM_ANCHORS * cout];
+    let mut out = crate::host::zeroed(geometry.num_queries * NUM_ANCHORS * cout);
     out.par_chunks_mut(queries_per_tile * NUM_ANCHORS * cout)
         .enumerate()
         .for_each_init(
@@ -194,7 +194,7 @@ pub fn convolve_expanded(
 ) -> Vec<f32> {
     let depth = NUM_KERNEL_POINTS * NUM_ANCHORS * cin;
     let width = expanded.len() / depth;
-    let mut out = vec![0.0f32; geometry.num_queries * width];
+    let mut out = crate::host::zeroed(geometry.num_queries * width);
     out.par_chunks_mut(queries_per_tile * width)
         .enumerate()
         .for_each_init(

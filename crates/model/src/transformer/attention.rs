@@ -250,7 +250,7 @@ fn geometric_scores_fused(q: &Tensor<4>, proj_p: &Linear, embeddings: &Tensor<3>
     );
     let (q, weight, e) = (q.values(), weight.values(), e.values());
     // qp[h, l, n, i] = Σ_j q[l, h, n, j] W[i, h·c + j]
-    let mut qp = vec![0.0f32; h * l * n * d];
+    let mut qp = crate::host::zeroed(h * l * n * d);
     qp.par_chunks_mut(n * d).enumerate().for_each(|(hl, out)| {
         let (head, anchor) = (hl / l, hl % l);
         let q_block = &q[(anchor * h + head) * n * c..][..n * c];
@@ -265,7 +265,7 @@ fn geometric_scores_fused(q: &Tensor<4>, proj_p: &Linear, embeddings: &Tensor<3>
         );
     });
     // out[n, h, l, m] = Σ_i qp[h, l, n, i] E[n, m, i]
-    let mut out = vec![0.0f32; n * h * l * m];
+    let mut out = crate::host::zeroed(n * h * l * m);
     out.par_chunks_mut(h * l * m)
         .enumerate()
         .for_each(|(point, out)| {

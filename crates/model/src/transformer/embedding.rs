@@ -377,7 +377,7 @@ fn embed_fused(
         AngleReduction::Max => 1.0,
         AngleReduction::Mean => 1.0 / k as f32,
     };
-    let mut out = vec![0.0f32; d_idx.len() * d];
+    let mut out = crate::host::zeroed(d_idx.len() * d);
     out.par_chunks_mut(d).enumerate().for_each_init(
         || vec![0.0f32; d],
         |reduced, (pair, e)| {
