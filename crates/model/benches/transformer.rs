@@ -2,13 +2,14 @@
 //! H 4, A 6) on random superpoints, SE3ET-I at N = M ≈ 350 and 700 and SE3ET-E at ≈ 350, with
 //! the geometric embedding timed on its own; and, as the peer in the same run, the geometric
 //! score term of one ESA layer computed the official way (materialising `proj_p(E)`, N² d) vs the
-//! fused `(q W_p)·E` used here.
+//! `(q W_p)·E` used here (`attention::geometric_scores`, on CPU the fused host kernel).
 //!
 //! Run: `cargo bench -p se3et-model --bench transformer` (prints to stderr).
 
 use std::time::Instant;
 
 use burn::prelude::*;
+use se3et_model::transformer::attention::geometric_scores;
 use se3et_model::transformer::{TransformerConfig, TransformerInput};
 
 mod common;
@@ -130,26 +131,13 @@ fn geometric_term_peer(n: usize, device: &Device) -> (f64, f64, f32) {
         materialised.push(start.elapsed().as_secs_f64());
 
         let start = Instant::now();
-        let weight = proj_p.weight.val().reshape([d, h, c]).permute([1, 2, 0]);
-        let q_p = q
-            .clone()
-            .swap_dims(0, 1)
-            .reshape([h, a * n, c])
-            .matmul(weight)
-            .reshape([h, a, n, d])
-            .permute([2, 1, 0, 3])
-            .reshape([n, a * h, d]);
         let bias = proj_p
             .bias
             .as_ref()
             .expect("bias")
             .val()
             .reshape([1, h, 1, c]);
-        let s_fused = q_p
-            .matmul(e.clone().swap_dims(1, 2))
-            .reshape([n, a, h, n])
-            .permute([1, 2, 0, 3])
-            + (q.clone() * bias).sum_dim(3);
+        let s_fused = geometric_scores(&q, proj_p, &e) + (q.clone() * bias).sum_dim(3);
         let ours = s_fused
             .to_data()
             .convert::<f32>()

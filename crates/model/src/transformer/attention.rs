@@ -230,6 +230,31 @@ fn query_dot_bias(q: &Tensor<4>, layer: &Linear) -> Option<Tensor<4>> {
         .map(|bias| (q.clone() * bias.val().reshape([1, h, 1, c])).sum_dim(3))
 }
 
+/// The geometric score term `(q W_p)·E = q·proj_p(E) − q·b_p` of the RPE self-attention, without
+/// materialising `proj_p(E)`: on the fused path by [`geometric_scores_fused`], else batched
+/// over the query point `n` with composed ops.
+///
+/// # Shapes
+/// - `q`: `(L, H, N, c)`; `proj_p` weight `(d, H·c)`; `embeddings`: `(N, M, d)`
+/// - output: `(L, H, N, M)`
+pub fn geometric_scores(q: &Tensor<4>, proj_p: &Linear, embeddings: &Tensor<3>) -> Tensor<4> {
+    if crate::host::enabled(q) {
+        return geometric_scores_fused(q, proj_p, embeddings);
+    }
+    let [l, h, n, c] = q.dims();
+    let [_, m, d] = embeddings.dims();
+    q.clone()
+        .swap_dims(0, 1)
+        .reshape([h, l * n, c])
+        .matmul(per_head_weight(proj_p, h))
+        .reshape([h, l, n, d])
+        .permute([2, 1, 0, 3])
+        .reshape([n, l * h, d])
+        .matmul(embeddings.clone().swap_dims(1, 2))
+        .reshape([n, l, h, m])
+        .permute([1, 2, 0, 3])
+}
+
 /// The fused-kernel path of the geometric score term `(q W_p)·E` (without the bias term; see
 /// [`crate::host`]): `qp = q W_pᵀ` per (head, anchor) by one GEMM each, then per query point `n`
 /// one GEMM `qp[n] (H·L, d) × E[n]ᵀ (d, M)`, reading `E` in place.
@@ -320,25 +345,10 @@ impl TransformerLayer {
             .as_ref()
             .expect("self-attention layer without proj_p");
         let [l, h, n, c] = q.dims();
-        let [_, m, d] = embeddings.dims();
-        let q_heads = q.clone().swap_dims(0, 1).reshape([h, l * n, c]);
-
+        let [_, m, _] = embeddings.dims();
         let mut scores = q.clone().matmul(k.swap_dims(2, 3));
-        // q·proj_p(E) = (q W_p)·E + q·b_p, batched over the query point n.
-        let scores_p = if crate::host::enabled(&q) {
-            geometric_scores_fused(&q, proj_p, &embeddings)
-        } else {
-            q_heads
-                .clone()
-                .matmul(per_head_weight(proj_p, h))
-                .reshape([h, l, n, d])
-                .permute([2, 1, 0, 3])
-                .reshape([n, l * h, d])
-                .matmul(embeddings.swap_dims(1, 2))
-                .reshape([n, l, h, m])
-                .permute([1, 2, 0, 3])
-        };
-        scores = scores + scores_p;
+        // q·proj_p(E) = (q W_p)·E + q·b_p.
+        scores = scores + geometric_scores(&q, proj_p, &embeddings);
         if let Some(bias) = query_dot_bias(&q, proj_p) {
             scores = scores + bias;
         }
@@ -346,7 +356,10 @@ impl TransformerLayer {
             let equiv = equiv.expect("ESA with proj_eq needs the equivariant embedding");
             let [_, _, _, e] = equiv.dims();
             // q·proj_eq(EQ) = (q W_eq)·EQ + q·b_eq, batched over (anchor, query point).
-            let q_eq = q_heads
+            let q_eq = q
+                .clone()
+                .swap_dims(0, 1)
+                .reshape([h, l * n, c])
                 .matmul(per_head_weight(proj_eq, h))
                 .reshape([h, l, n, e])
                 .permute([1, 2, 0, 3])
