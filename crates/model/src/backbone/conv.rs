@@ -233,14 +233,7 @@ impl KpConvInterSo3 {
                 let sums = &mut sums[..count * NUM_ANCHORS * depth];
                 let queries = start..start + count;
                 host::orbit_sums(sums, x, cin, geometry, &self.weight_rows, queries);
-                crate::host::gemm(
-                    out,
-                    sums,
-                    weight,
-                    [count * NUM_ANCHORS, depth, cout],
-                    false,
-                    true,
-                );
+                host::contract_sums(out, sums, weight, cout, true);
             }
             out
         };

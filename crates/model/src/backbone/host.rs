@@ -165,17 +165,17 @@ pub fn convolve_tiled(
                     let p = tile * queries_per_tile + i;
                     query_sums(g, p, x, cin, geometry, &members, scratch);
                 }
-                crate::host::gemm(
-                    out,
-                    sums,
-                    weight,
-                    [count * NUM_ANCHORS, depth, cout],
-                    false,
-                    false,
-                );
+                contract_sums(out, sums, weight, cout, false);
             },
         );
     out
+}
+
+/// `out = G · W` for row sums `G` (`(rows, depth)`) and a `(depth, cout)` weight, all
+/// row-major; `parallel` as in [`crate::host::gemm`].
+pub fn contract_sums(out: &mut [f32], sums: &[f32], weight: &[f32], cout: usize, parallel: bool) {
+    let (rows, depth) = (out.len() / cout, weight.len() / cout);
+    crate::host::gemm(out, sums, weight, [rows, depth, cout], false, parallel);
 }
 
 /// The convolution for very few input channels, where the weight-row sums cost more than

@@ -218,41 +218,43 @@ pub fn equivariant_embedding(
     out
 }
 
-/// `(P,) → (P, d)` interleaved sinusoidal embedding: channel `2i` is `sin(x·div[i])`, `2i + 1`
-/// is `cos(x·div[i])`, in float32 like the official module.
-fn sinusoidal(indices: &[f32], div: &[f32], device: &Device) -> Tensor<2> {
+/// `(P,) → (P, d)` rows whose channels `2i`, `2i + 1` are `pair(x, div[i])`.
+fn interleaved(
+    indices: &[f32],
+    div: &[f32],
+    device: &Device,
+    pair: impl Fn(f32, f32) -> (f32, f32) + Sync,
+) -> Tensor<2> {
     let d = 2 * div.len();
     let mut values = vec![0.0f32; indices.len() * d];
     values
         .par_chunks_mut(d)
         .zip(indices.par_iter())
         .for_each(|(row, &x)| {
-            for (i, &w) in div.iter().enumerate() {
-                let omega = x * w;
-                row[2 * i] = omega.sin();
-                row[2 * i + 1] = omega.cos();
+            for (channels, &w) in row.chunks_exact_mut(2).zip(div) {
+                (channels[0], channels[1]) = pair(x, w);
             }
         });
     Tensor::from_data(TensorData::new(values, [indices.len(), d]), device)
 }
 
+/// `(P,) → (P, d)` interleaved sinusoidal embedding: channel `2i` is `sin(x·div[i])`, `2i + 1`
+/// is `cos(x·div[i])`, in float32 like the official module.
+fn sinusoidal(indices: &[f32], div: &[f32], device: &Device) -> Tensor<2> {
+    interleaved(indices, div, device, |x, w| {
+        let omega = x * w;
+        (omega.sin(), omega.cos())
+    })
+}
+
 /// `step · d/dx emb(x)` at `indices`, `(P, d)`: channel `2i` is `step · div[i] · cos(x·div[i])`,
 /// `2i + 1` is `−step · div[i] · sin(x·div[i])`.
 fn sinusoidal_slopes(indices: &[f32], div: &[f32], step: f64, device: &Device) -> Tensor<2> {
-    let d = 2 * div.len();
-    let mut values = vec![0.0f32; indices.len() * d];
-    values
-        .par_chunks_mut(d)
-        .zip(indices.par_iter())
-        .for_each(|(row, &x)| {
-            for (i, &w) in div.iter().enumerate() {
-                let omega = f64::from(x) * f64::from(w);
-                let scale = step * f64::from(w);
-                row[2 * i] = (scale * omega.cos()) as f32;
-                row[2 * i + 1] = (-scale * omega.sin()) as f32;
-            }
-        });
-    Tensor::from_data(TensorData::new(values, [indices.len(), d]), device)
+    interleaved(indices, div, device, |x, w| {
+        let omega = f64::from(x) * f64::from(w);
+        let scale = step * f64::from(w);
+        ((scale * omega.cos()) as f32, (-scale * omega.sin()) as f32)
+    })
 }
 
 /// The cubic Hermite weights `(h00, h10, h01, h11)` at `t ∈ [0, 1]`.
