@@ -198,9 +198,8 @@ impl KpConvInterSo3 {
 
     /// The fused-kernel path of [`Self::forward`] (see [`crate::host`]): for a few input
     /// channels, the gathered features times the expanded weight ([`host::convolve_expanded`]);
-    /// otherwise the weight-row sums
-    /// `G` of the gathered features ([`host::orbit_sums`]), then the GEMM
-    /// `(P · 6, rows · Cin) × (rows · Cin, Cout)` against the parameter itself; the depth is
+    /// otherwise the weight-row sums `G` of the gathered features ([`host::orbit_sums`]), then
+    /// the GEMM `(P · 6, rows · Cin) × (rows · Cin, Cout)` against the parameter itself; the depth is
     /// 27 · Cin (36 · Cin for `Reference`) instead of 90 · Cin. A weight that fits in cache is
     /// applied per tile of queries while their `G` is still in cache
     /// ([`host::convolve_tiled`]); a larger one per chunk of queries, by one parallel GEMM.
@@ -225,7 +224,7 @@ impl KpConvInterSo3 {
             host::convolve_tiled(x, cin, weight, geometry, &self.weight_rows, per_tile)
         } else {
             let mut out = crate::host::zeroed(queries * NUM_ANCHORS * cout);
-            let chunk = (CHUNK_FLOATS / (NUM_ANCHORS * depth)).clamp(1, queries);
+            let chunk = (CHUNK_FLOATS / (NUM_ANCHORS * depth)).clamp(1, queries.max(1));
             let mut sums = crate::host::zeroed(chunk * NUM_ANCHORS * depth);
             for (i, out) in out.chunks_mut(chunk * NUM_ANCHORS * cout).enumerate() {
                 let start = i * chunk;
