@@ -3,6 +3,7 @@
 //! fixtures README). Skipped when ../shared is absent.
 
 use burn::prelude::*;
+use burn::store::ModuleSnapshot;
 use burn::tensor::TensorData;
 use se3et_model::backbone::tables::{NUM_ANCHORS, e2pn, kernel_points_f32};
 use se3et_model::backbone::{
@@ -37,6 +38,28 @@ fn geometry(fx: &Fixture, q: &str, s: &str, nb: &str, device: &Device) -> ConvGe
     let (q, s) = (points(fx, q), points(fx, s));
     let nb = table(fx, nb, s.len());
     ConvGeometry::new(&q, &s, &nb, 0.0625, 0.05, device).expect("valid fixture geometry")
+}
+
+/// The geometry of a block fixture's inputs `input.{q_pts, s_pts, neighb_inds}`.
+fn block_geometry(fx: &Fixture, device: &Device) -> ConvGeometry {
+    geometry(
+        fx,
+        "input.q_pts",
+        "input.s_pts",
+        "input.neighb_inds",
+        device,
+    )
+}
+
+/// Loads a block fixture's official parameters into `block`; the only keys left unused must be
+/// the frozen geometry tables, which are recomputed rather than loaded.
+fn load_block<M: Module + ModuleSnapshot>(fx: &Fixture, block: &mut M) {
+    let report = fx.load_params(block, "").expect("weights load");
+    assert!(
+        report.unused_keys.iter().all(|k| is_frozen_table(k)),
+        "unused: {:?}",
+        report.unused_keys
+    );
 }
 
 fn check(fx: &Fixture, actual: &Tensor<3>, name: &str, device: &Device) {
@@ -84,16 +107,7 @@ fn conv_matches_official_kpconv_inter_so3_non_strided_and_strided() {
     let device = Device::flex();
     let conv = KpConvInterSo3::from_weights(fx.float::<4>("param.weights", &device), REFERENCE);
     let x = fx.float::<3>("input.x", &device);
-    let y = conv.forward(
-        x.clone(),
-        &geometry(
-            &fx,
-            "input.q_pts",
-            "input.s_pts",
-            "input.neighb_inds",
-            &device,
-        ),
-    );
+    let y = conv.forward(x.clone(), &block_geometry(&fx, &device));
     check(&fx, &y, "output.y", &device);
     let g = geometry(
         &fx,
@@ -116,19 +130,8 @@ fn simple_block_matches_official_simple_block_epn() {
     };
     let device = Device::flex();
     let mut block = SimpleBlockEpn::new(1, 16, 4, REFERENCE, &device);
-    let report = fx.load_params(&mut block, "").expect("weights load");
-    assert!(
-        report.unused_keys.iter().all(|k| is_frozen_table(k)),
-        "unused: {:?}",
-        report.unused_keys
-    );
-    let g = geometry(
-        &fx,
-        "input.q_pts",
-        "input.s_pts",
-        "input.neighb_inds",
-        &device,
-    );
+    load_block(&fx, &mut block);
+    let g = block_geometry(&fx, &device);
     let y = block.forward(fx.float::<3>("input.x", &device), &g);
     check(&fx, &y, "output.y", &device);
 }
@@ -143,19 +146,8 @@ fn resnet_bottleneck_block_matches_official_resnetb_with_skip_conv() {
     };
     let device = Device::flex();
     let mut block = ResnetBottleneckBlockEpn::new(16, 32, 4, false, REFERENCE, &device);
-    let report = fx.load_params(&mut block, "").expect("weights load");
-    assert!(
-        report.unused_keys.iter().all(|k| is_frozen_table(k)),
-        "unused: {:?}",
-        report.unused_keys
-    );
-    let g = geometry(
-        &fx,
-        "input.q_pts",
-        "input.s_pts",
-        "input.neighb_inds",
-        &device,
-    );
+    load_block(&fx, &mut block);
+    let g = block_geometry(&fx, &device);
     let y = block.forward(fx.float::<3>("input.x", &device), &g);
     check(&fx, &y, "output.y", &device);
 }
@@ -171,14 +163,8 @@ fn strided_resnet_block_matches_official_resnetb_strided_with_max_pool_shortcut(
     let device = Device::flex();
     let mut block = ResnetBottleneckBlockEpn::new(32, 32, 4, true, REFERENCE, &device);
     assert!(block.skip_conv.is_none());
-    fx.load_params(&mut block, "").expect("weights load");
-    let g = geometry(
-        &fx,
-        "input.q_pts",
-        "input.s_pts",
-        "input.neighb_inds",
-        &device,
-    );
+    load_block(&fx, &mut block);
+    let g = block_geometry(&fx, &device);
     let y = block.forward(fx.float::<3>("input.x", &device), &g);
     check(&fx, &y, "output.y", &device);
 }
