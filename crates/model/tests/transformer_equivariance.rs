@@ -109,6 +109,21 @@ fn assert_equivariant<const R: usize>(actual: &Tensor<R>, expected: &Tensor<R>, 
     assert!(error <= TOLERANCE, "{what}: relative error {error:e}");
 }
 
+/// `actual` is `expected` with its anchor axis (0) permuted by rotation `g`.
+fn assert_anchors_rotated<const R: usize>(
+    actual: &Tensor<R>,
+    expected: &Tensor<R>,
+    tables: &AnchorTables,
+    g: usize,
+    what: &str,
+) {
+    assert_equivariant(
+        actual,
+        &rotate_anchors(expected.clone(), 0, tables, g),
+        what,
+    );
+}
+
 /// Index of `R_h⁻¹ R_r R_g` among the group's rotations.
 fn conjugate(tables: &AnchorTables, h: usize, r: usize, g: usize) -> usize {
     let mul = |a: &[[f64; 3]; 3], b: &[[f64; 3]; 3]| {
@@ -143,12 +158,8 @@ fn esa_is_anchor_permutation_equivariant_with_and_without_the_equivariant_term()
                 eq.clone().map(|e| rotate_anchors(e, 0, &tables, g)),
             );
             let what = format!("ESA (e = {d_equiv}) rotation {g}");
-            assert_equivariant(&out_g, &rotate_anchors(out.clone(), 0, &tables, g), &what);
-            assert_equivariant(
-                &probabilities_g,
-                &rotate_anchors(probabilities.clone(), 0, &tables, g),
-                &what,
-            );
+            assert_anchors_rotated(&out_g, &out, &tables, g, &what);
+            assert_anchors_rotated(&probabilities_g, &probabilities, &tables, g, &what);
         }
     }
 }
@@ -169,11 +180,7 @@ fn ica_output_permutes_with_its_equivariant_values() {
             x1.clone(),
             rotate_anchors(values.clone(), 0, &tables, g),
         );
-        assert_equivariant(
-            &out_g,
-            &rotate_anchors(out.clone(), 0, &tables, g),
-            &format!("ICA {g}"),
-        );
+        assert_anchors_rotated(&out_g, &out, &tables, g, &format!("ICA {g}"));
     }
 }
 
@@ -190,7 +197,7 @@ fn aca_is_equivariant_in_the_query_anchors_and_invariant_in_the_key_anchors() {
             rotate_anchors(x1.clone(), 0, &tables, h),
         );
         let what = format!("ACA query {g} key {h}");
-        assert_equivariant(&out_gh, &rotate_anchors(out.clone(), 0, &tables, g), &what);
+        assert_anchors_rotated(&out_gh, &out, &tables, g, &what);
         // W'[a, e] = W[π_g⁻¹(a), π_h⁻¹(e)]
         let expected = rotate_anchors(
             rotate_anchors(weights.clone(), 0, &tables, g),
@@ -216,7 +223,7 @@ fn rca_is_equivariant_for_group_permutations_and_its_weights_follow_conjugation(
             rotate_anchors(x1.clone(), 0, &tables, h),
         );
         let what = format!("RCA query {g} key {h}");
-        assert_equivariant(&out_gh, &rotate_anchors(out.clone(), 0, &tables, g), &what);
+        assert_anchors_rotated(&out_gh, &out, &tables, g, &what);
         // w'[r] = w[h⁻¹ r g]
         let expected: Vec<f32> = (0..24)
             .map(|r| weights[conjugate(&tables, h, r, g)])
@@ -259,12 +266,8 @@ fn rotcompress_after_rca_alignment_is_invariant_to_src_rotation_and_follows_ref_
             src_eq.clone(),
         );
         let what = format!("ref rotation {g}");
-        assert_equivariant(&x0_g, &rotate_anchors(x0.clone(), 0, &tables, g), &what);
-        assert_equivariant(
-            &aligned_g,
-            &rotate_anchors(aligned.clone(), 0, &tables, g),
-            &what,
-        );
+        assert_anchors_rotated(&x0_g, &x0, &tables, g, &what);
+        assert_anchors_rotated(&aligned_g, &aligned, &tables, g, &what);
     }
 }
 
@@ -383,14 +386,18 @@ fn se3et_i_transformer_is_invariant_under_all_24_rotations_of_either_cloud() {
             // ICA takes its values from the other cloud: from block 1 on, the ref equivariant
             // features live in the src anchor frame (the first ICA gives ref src's values).
             let ref_frame = if i == 0 { g } else { h };
-            assert_equivariant(
+            assert_anchors_rotated(
                 block_gh.ref_equivariant.as_ref().unwrap(),
-                &rotate_anchors(ref_eq, 0, &tables, ref_frame),
+                &ref_eq,
+                &tables,
+                ref_frame,
                 &what,
             );
-            assert_equivariant(
+            assert_anchors_rotated(
                 block_gh.src_equivariant.as_ref().unwrap(),
-                &rotate_anchors(src_eq, 0, &tables, h),
+                &src_eq,
+                &tables,
+                h,
                 &what,
             );
         }
@@ -430,9 +437,11 @@ fn se3et_e_block_list_is_invariant_under_all_24_rotations_of_src() {
                 block.ref_equivariant.as_ref().unwrap(),
                 &what,
             );
-            assert_equivariant(
+            assert_anchors_rotated(
                 block_h.src_equivariant.as_ref().unwrap(),
-                &rotate_anchors(block.src_equivariant.clone().unwrap(), 0, &tables, h),
+                block.src_equivariant.as_ref().unwrap(),
+                &tables,
+                h,
                 &what,
             );
         }
