@@ -142,18 +142,23 @@ fn eval_runs_a_pair_csv_with_rotations_skips_absent_fragments_and_writes_tables(
     );
     let pairs = dir.path().join("pairs.csv");
     std::fs::write(&pairs, csv).unwrap();
+    let fragments = dir.path().join("fragments");
+    // One rotated trial per pair, into `out`.
+    let eval = |out: &Path| {
+        se3et(&[
+            "eval",
+            "--pairs",
+            pairs.to_str().unwrap(),
+            "--fragments",
+            fragments.to_str().unwrap(),
+            "--rotations",
+            "1",
+            "--output",
+            out.to_str().unwrap(),
+        ])
+    };
     let out = dir.path().join("out");
-    let (ok, stdout, stderr) = se3et(&[
-        "eval",
-        "--pairs",
-        pairs.to_str().unwrap(),
-        "--fragments",
-        dir.path().join("fragments").to_str().unwrap(),
-        "--rotations",
-        "1",
-        "--output",
-        out.to_str().unwrap(),
-    ]);
+    let (ok, stdout, stderr) = eval(&out);
     assert!(ok, "{stderr}");
     assert!(stderr.contains("1 skipped"), "{stderr}");
     assert!(
@@ -177,17 +182,7 @@ fn eval_runs_a_pair_csv_with_rotations_skips_absent_fragments_and_writes_tables(
 
     // The same command again gives the same rotations (seeded per pair and trial).
     let out2 = dir.path().join("out2");
-    let (ok, _, stderr) = se3et(&[
-        "eval",
-        "--pairs",
-        pairs.to_str().unwrap(),
-        "--fragments",
-        dir.path().join("fragments").to_str().unwrap(),
-        "--rotations",
-        "1",
-        "--output",
-        out2.to_str().unwrap(),
-    ]);
+    let (ok, _, stderr) = eval(&out2);
     assert!(ok, "{stderr}");
     let again: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out2.join("pairs.json")).unwrap()).unwrap();
