@@ -448,21 +448,27 @@ fn se3et_e_block_list_is_invariant_under_all_24_rotations_of_src() {
     }
 }
 
+/// The SE3ET-I embedding settings (sigma_d 0.2 m, sigma_a 15°, 3 angle neighbours, max) at
+/// width `hidden_dim` with the given table steps.
+fn embedding_config(hidden_dim: usize, angle_step: f64, distance_step: f64) -> EmbeddingConfig {
+    EmbeddingConfig {
+        hidden_dim,
+        sigma_d: 0.2,
+        sigma_a: 15.0,
+        angle_k: 3,
+        reduction_a: AngleReduction::Max,
+        n_level_equiv: 0,
+        angle_table_step: angle_step,
+        distance_table_step: distance_step,
+    }
+}
+
 #[test]
 fn geometric_embedding_is_invariant_under_the_octahedral_rotations() {
     let tables = AnchorTables::octahedral();
     let embedding = deterministic(
-        EmbeddingConfig {
-            hidden_dim: D,
-            sigma_d: 0.2,
-            sigma_a: 15.0,
-            angle_k: 3,
-            reduction_a: AngleReduction::Max,
-            n_level_equiv: 0,
-            angle_table_step: DEFAULT_ANGLE_TABLE_STEP,
-            distance_table_step: DEFAULT_DISTANCE_TABLE_STEP,
-        }
-        .init(tables.sections.clone(), &device()),
+        embedding_config(D, DEFAULT_ANGLE_TABLE_STEP, DEFAULT_DISTANCE_TABLE_STEP)
+            .init(tables.sections.clone(), &device()),
         100,
     );
     let cloud = points(11, 101);
@@ -481,17 +487,7 @@ fn interpolated_embedding_matches_the_exact_one_within_float_noise() {
     let tables = AnchorTables::octahedral();
     let build = |(angle_step, distance_step), device: &Device| {
         deterministic(
-            EmbeddingConfig {
-                hidden_dim: 64,
-                sigma_d: 0.2,
-                sigma_a: 15.0,
-                angle_k: 3,
-                reduction_a: AngleReduction::Max,
-                n_level_equiv: 0,
-                angle_table_step: angle_step,
-                distance_table_step: distance_step,
-            }
-            .init(tables.sections.clone(), device),
+            embedding_config(64, angle_step, distance_step).init(tables.sections.clone(), device),
             110,
         )
     };
@@ -521,17 +517,8 @@ fn a_cloud_too_wide_for_the_distance_table_is_embedded_exactly() {
     let tables = AnchorTables::octahedral();
     let build = |distance_step| {
         deterministic(
-            EmbeddingConfig {
-                hidden_dim: 32,
-                sigma_d: 0.2,
-                sigma_a: 15.0,
-                angle_k: 3,
-                reduction_a: AngleReduction::Max,
-                n_level_equiv: 0,
-                angle_table_step: DEFAULT_ANGLE_TABLE_STEP,
-                distance_table_step: distance_step,
-            }
-            .init(tables.sections.clone(), &device()),
+            embedding_config(32, DEFAULT_ANGLE_TABLE_STEP, distance_step)
+                .init(tables.sections.clone(), &device()),
             120,
         )
     };
