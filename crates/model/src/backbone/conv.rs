@@ -216,9 +216,9 @@ impl KpConvInterSo3 {
         let x = x.values();
         let queries = geometry.num_queries;
         let out = if cin <= EXPANDED_MAX_IN_DIM {
-            let expanded = self.weight_rows.expand(weight, cin, cout);
+            let expanded = crate::host::HostView::new(&self.expanded_weight());
             let per_tile = (TILE_FLOATS / (NUM_KERNEL_POINTS * NUM_ANCHORS * cin)).max(1);
-            host::convolve_expanded(x, cin, &expanded, geometry, per_tile)
+            host::convolve_expanded(x, cin, expanded.values(), geometry, per_tile)
         } else if depth * cout <= TILED_WEIGHT_FLOATS {
             let per_tile = (TILE_FLOATS / (NUM_ANCHORS * depth)).max(1);
             host::convolve_tiled(x, cin, weight, geometry, &self.weight_rows, per_tile)

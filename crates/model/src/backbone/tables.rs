@@ -129,27 +129,6 @@ impl WeightRows {
         self.rows[(k * NUM_ANCHORS + a) * NUM_ANCHORS + r]
     }
 
-    /// The expanded weight `W_g[(k, a, c), (r, d)] = W[row(r, k, a), c, d]` of a row-major
-    /// `(rows, Cin, Cout)` weight.
-    ///
-    /// # Shapes
-    /// - `weight`: `(rows · Cin · Cout)`;
-    /// - returns `(15 · 6 · Cin, 6 · Cout)` row-major.
-    pub fn expand(&self, weight: &[f32], cin: usize, cout: usize) -> Vec<f32> {
-        let width = NUM_ANCHORS * cout;
-        let mut out = vec![0.0f32; NUM_KERNEL_POINTS * NUM_ANCHORS * cin * width];
-        for (ka, rows) in out.chunks_exact_mut(cin * width).enumerate() {
-            let (k, a) = (ka / NUM_ANCHORS, ka % NUM_ANCHORS);
-            for (c, row) in rows.chunks_exact_mut(width).enumerate() {
-                for (r, block) in row.chunks_exact_mut(cout).enumerate() {
-                    let w = (self.row(r, k, a) * cin + c) * cout;
-                    block.copy_from_slice(&weight[w..w + cout]);
-                }
-            }
-        }
-        out
-    }
-
     /// The official tying: row `o(r, k) * 6 + beta(a, r)` of the `(6, 6, Cin, Cout)` weight.
     pub fn reference() -> Self {
         let t = e2pn();
