@@ -202,7 +202,8 @@ impl KpConvInterSo3 {
     /// the GEMM `(P · 6, rows · Cin) × (rows · Cin, Cout)` against the parameter itself; the depth is
     /// 27 · Cin (36 · Cin for `Reference`) instead of 90 · Cin. A weight that fits in cache is
     /// applied per tile of queries while their `G` is still in cache
-    /// ([`host::convolve_tiled`]); a larger one per chunk of queries, by one parallel GEMM.
+    /// ([`host::convolve_tiled`]); a larger one per chunk of queries, by one parallel GEMM
+    /// ([`host::convolve_chunked`]).
     ///
     /// # Shapes
     /// As [`Self::forward`].
@@ -223,18 +224,8 @@ impl KpConvInterSo3 {
             let per_tile = (TILE_FLOATS / (NUM_ANCHORS * depth)).max(1);
             host::convolve_tiled(x, cin, weight, geometry, &self.weight_rows, per_tile)
         } else {
-            let mut out = crate::host::zeroed(queries * NUM_ANCHORS * cout);
-            let chunk = (CHUNK_FLOATS / (NUM_ANCHORS * depth)).clamp(1, queries.max(1));
-            let mut sums = crate::host::zeroed(chunk * NUM_ANCHORS * depth);
-            for (i, out) in out.chunks_mut(chunk * NUM_ANCHORS * cout).enumerate() {
-                let start = i * chunk;
-                let count = out.len() / (NUM_ANCHORS * cout);
-                let sums = &mut sums[..count * NUM_ANCHORS * depth];
-                let queries = start..start + count;
-                host::orbit_sums(sums, x, cin, geometry, &self.weight_rows, queries);
-                host::contract_sums(out, sums, weight, cout, true);
-            }
-            out
+            let per_chunk = (CHUNK_FLOATS / (NUM_ANCHORS * depth)).clamp(1, queries.max(1));
+            host::convolve_chunked(x, cin, weight, geometry, &self.weight_rows, per_chunk)
         };
         crate::host::from_host(out, [queries, NUM_ANCHORS, cout], &device)
     }

@@ -171,9 +171,40 @@ pub fn convolve_tiled(
     out
 }
 
+/// The convolution of [`convolve_tiled`] for a weight too large to stay in cache: per chunk of
+/// `queries_per_chunk` queries, their row sums ([`orbit_sums`], in parallel) into one reused
+/// buffer, then one parallel GEMM into the chunk's rows of the output.
+///
+/// # Shapes
+/// As [`convolve_tiled`].
+pub fn convolve_chunked(
+    x: &[f32],
+    cin: usize,
+    weight: &[f32],
+    geometry: &ConvGeometry,
+    rows: &WeightRows,
+    queries_per_chunk: usize,
+) -> Vec<f32> {
+    let depth = rows.num_rows * cin;
+    let cout = weight.len() / depth;
+    let mut out = crate::host::zeroed(geometry.num_queries * NUM_ANCHORS * cout);
+    let mut sums = crate::host::zeroed(queries_per_chunk * NUM_ANCHORS * depth);
+    for (i, out) in out
+        .chunks_mut(queries_per_chunk * NUM_ANCHORS * cout)
+        .enumerate()
+    {
+        let start = i * queries_per_chunk;
+        let count = out.len() / (NUM_ANCHORS * cout);
+        let sums = &mut sums[..count * NUM_ANCHORS * depth];
+        orbit_sums(sums, x, cin, geometry, rows, start..start + count);
+        contract_sums(out, sums, weight, cout, true);
+    }
+    out
+}
+
 /// `out = G · W` for row sums `G` (`(rows, depth)`) and a `(depth, cout)` weight, all
 /// row-major; `parallel` as in [`crate::host::gemm`].
-pub fn contract_sums(out: &mut [f32], sums: &[f32], weight: &[f32], cout: usize, parallel: bool) {
+fn contract_sums(out: &mut [f32], sums: &[f32], weight: &[f32], cout: usize, parallel: bool) {
     let (rows, depth) = (out.len() / cout, weight.len() / cout);
     crate::host::gemm(out, sums, weight, [rows, depth, cout], false, parallel);
 }
