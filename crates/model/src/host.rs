@@ -24,40 +24,22 @@ pub fn enabled<const D: usize>(tensor: &Tensor<D>) -> bool {
     tensor.dtype() == DType::F32 && !device.is_autodiff() && device == Device::flex()
 }
 
-/// The host buffer of a tensor, to read with [`values`] ([`in_place`] edits one). No copy when
-/// the buffer is not shared, unlike converting it to a `Vec`, which re-allocates to drop burn's
-/// alignment.
-pub(crate) fn host_data<const D: usize>(tensor: Tensor<D>) -> TensorData {
-    tensor.into_data()
-}
-
-/// The `f32` values of a host buffer, row-major.
+/// Runs `kernel` on the row-major values of `tensor` in place and returns the tensor (no copy
+/// when the buffer is not shared: `into_data` hands it over, unlike converting it to a `Vec`,
+/// which re-allocates to drop burn's alignment).
 ///
 /// # Panics
-/// If the buffer is not `f32` (callers check [`enabled`] first).
-pub(crate) fn values(data: &TensorData) -> &[f32] {
-    data.as_slice::<f32>()
-        .expect("the fused path runs on f32 tensors")
-}
-
-/// The `f32` values of a host buffer, mutable.
-///
-/// # Panics
-/// As [`values`].
-fn values_mut(data: &mut TensorData) -> &mut [f32] {
-    data.as_mut_slice::<f32>()
-        .expect("the fused path runs on f32 tensors")
-}
-
-/// Runs `kernel` on the values of `tensor` in place and returns the tensor (no copy when the
-/// buffer is not shared).
+/// If the tensor is not `f32` (callers check [`enabled`] first).
 pub(crate) fn in_place<const D: usize>(
     tensor: Tensor<D>,
     kernel: impl FnOnce(&mut [f32]),
 ) -> Tensor<D> {
     let device = tensor.device();
-    let mut data = host_data(tensor);
-    kernel(values_mut(&mut data));
+    let mut data = tensor.into_data();
+    kernel(
+        data.as_mut_slice::<f32>()
+            .expect("the fused path runs on f32 tensors"),
+    );
     Tensor::from_data(data, &device)
 }
 
@@ -71,8 +53,8 @@ pub(crate) fn from_host<const D: usize>(
 }
 
 /// A read-only view of the `f32` host buffer of a Flex tensor. It shares the buffer, so unlike
-/// [`host_data`] it copies nothing when other handles hold it too (only a strided tensor is
-/// made contiguous first).
+/// `into_data` it copies nothing when other handles hold it too (only a strided tensor is made
+/// contiguous first).
 pub(crate) struct HostView(FlexTensor);
 
 impl HostView {

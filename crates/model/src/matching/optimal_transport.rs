@@ -126,14 +126,18 @@ impl LearnableLogOptimalTransport {
         // Log-domain Sinkhorn iterations, starting from u = v = 0.
         if crate::host::enabled(&padded) {
             let shape = [batch, num_rows + 1, num_cols + 1];
-            use crate::host::{host_data, values};
-            let (log_mu, log_nu, norm) = (host_data(log_mu), host_data(log_nu), host_data(norm));
+            use crate::host::HostView;
+            let (log_mu, log_nu, norm) = (
+                HostView::new(&log_mu),
+                HostView::new(&log_nu),
+                HostView::new(&norm),
+            );
             return crate::host::in_place(padded, |z| {
                 sinkhorn_fused(
                     z,
-                    values(&log_mu),
-                    values(&log_nu),
-                    values(&norm),
+                    log_mu.values(),
+                    log_nu.values(),
+                    norm.values(),
                     shape,
                     self.num_iterations,
                 );
