@@ -139,8 +139,8 @@ pub struct TransformerConfig {
     /// Not an official key: step of the interpolation table of the angle embedding
     /// `proj_a(emb(a))`, in angle-index units (default [`DEFAULT_ANGLE_TABLE_STEP`]; 0 = exact,
     /// one `d × d` projection per (n, m, j) triplet as officially). The table holds the values
-    /// and the exact slopes, for cubic Hermite interpolation: error ≲ step⁴ / 384 · |f⁗|
-    /// (below 1e-8 at the default), far below float32-vs-float64 noise.
+    /// and the exact slopes, for cubic Hermite interpolation: error ≲ step⁴ / 384 · |f⁗|; at
+    /// the default the tests hold the embedding within 1e-6 of the exact one.
     #[serde(default = "default_angle_table_step")]
     pub angle_table_step: f64,
     /// Not an official key: step of the interpolation table of the distance embedding
