@@ -1,7 +1,12 @@
-//! Realism of the synthetic indoor pairs: FPFH + RANSAC success rates (RRE < 15 deg, RTE < 0.3 m)
-//! per overlap bin on synthetic pairs, side by side with the real 3DMatch pairs in `../shared`.
+//! Realism of the synthetic indoor pairs, side by side with the real 3DMatch fragments and pairs
+//! in `../shared` (or the demo pair in `data/demo` when `../shared` is absent):
+//! - fragment statistics ([`se3et_data::synth::realism`]): point count and extents at 2.5 cm,
+//!   share of points on the largest 1/3/5 planes, the surface-variation histogram, the share of
+//!   normals on one dominant orthogonal frame, FPFH entropy, spread and mean descriptor;
+//! - FPFH + RANSAC success rates (RRE < 15 deg, RTE < 0.3 m) per overlap bin;
+//! - generation time per scene.
 //!
-//! `cargo run -p se3et-data --release --example realism -- [PAIRS_PER_BIN] [SEED] [BUDGET_S]`
+//! `cargo run -p se3et-data --release --example realism -- [PAIRS_PER_BIN] [SEED] [BUDGET_S] [STATS_SCENES]`
 
 // A reporting binary prints its table on stdout.
 #![allow(clippy::print_stdout)]
@@ -11,6 +16,9 @@ use std::time::Instant;
 
 use se3et_cloud::PointCloud;
 use se3et_data::synth::indoor;
+use se3et_data::synth::realism::{
+    FragmentStats, FragmentStatsConfig, VARIATION_BIN_EDGES, fragment_stats,
+};
 use se3et_registration::benchmark::read_pairs_csv;
 use se3et_registration::metrics::{rre_deg, rte_m};
 use se3et_registration::pipeline::{FpfhPipelineConfig, register_fpfh};
@@ -42,7 +50,9 @@ fn main() {
     let per_bin: usize = args.first().and_then(|a| a.parse().ok()).unwrap_or(200);
     let seed: u64 = args.get(1).and_then(|a| a.parse().ok()).unwrap_or(2024);
     let budget_s: f64 = args.get(2).and_then(|a| a.parse().ok()).unwrap_or(1200.0);
+    let stats_scenes: usize = args.get(3).and_then(|a| a.parse().ok()).unwrap_or(3);
     let config = FpfhPipelineConfig::default();
+    let stats_config = FragmentStatsConfig::default();
     let start = Instant::now();
 
     // Real pairs first (few), so they are always reported.
@@ -81,15 +91,30 @@ fn main() {
         Err(e) => println!("real pairs not available: {e}"),
     }
 
+    let real_stats = real_fragment_stats(&shared, &stats_config);
+
     // Synthetic pairs, scene by scene, until each bin has `per_bin` pairs or the budget is spent.
     let indoor_config = indoor::IndoorConfig::default();
     let mut synthetic = [(0usize, 0usize); 2];
     let mut histogram = [0usize; 10];
     let mut scene_index = 0;
     let mut overlaps = [Vec::new(), Vec::new()];
-    'scenes: while (synthetic[0].1 < per_bin || synthetic[1].1 < per_bin) && scene_index < 200 {
+    let mut synthetic_stats = Vec::new();
+    let mut generation_s = 0.0;
+    'scenes: while (synthetic[0].1 < per_bin
+        || synthetic[1].1 < per_bin
+        || scene_index < stats_scenes)
+        && scene_index < 200
+    {
+        let generation = Instant::now();
         let scene = indoor::generate_scene(&indoor_config, seed, scene_index).expect("scene");
+        generation_s += generation.elapsed().as_secs_f64();
         scene_index += 1;
+        if scene_index <= stats_scenes {
+            for fragment in &scene.fragments {
+                synthetic_stats.push(fragment_stats(fragment, &stats_config).expect("stats"));
+            }
+        }
         for pair in &scene.pairs {
             histogram[((pair.overlap * 10.0) as usize).min(9)] += 1;
         }
@@ -148,6 +173,13 @@ fn main() {
         );
     }
     println!(
+        "\ngeneration: {scene_index} scenes in {generation_s:.1} s = {:.2} s/scene ({} threads); generator version {}",
+        generation_s / scene_index.max(1) as f64,
+        rayon::current_num_threads(),
+        indoor::INDOOR_GENERATOR_VERSION
+    );
+    print_stats_table(&real_stats, &synthetic_stats);
+    println!(
         "\noverlap histogram of all generated pairs (share of src points within {} m, {scene_index} scenes):",
         se3et_data::synth::OVERLAP_RADIUS_3DMATCH_M
     );
@@ -158,4 +190,86 @@ fn main() {
             (b + 1) as f64 / 10.0
         );
     }
+}
+
+/// Statistics of the real redkitchen fragments, or of the demo pair when `../shared` is absent.
+fn real_fragment_stats(shared: &Path, config: &FragmentStatsConfig) -> Vec<FragmentStats> {
+    let fragments = shared.join("fragments/7-scenes-redkitchen");
+    let mut paths: Vec<_> = std::fs::read_dir(&fragments)
+        .map(|dir| dir.flatten().map(|e| e.path()).collect())
+        .unwrap_or_default();
+    if paths.is_empty() {
+        let demo = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../data/demo");
+        println!("{} not found: real statistics from {}", fragments.display(), demo.display());
+        paths = vec![demo.join("ref.npy"), demo.join("src.npy")];
+    }
+    paths.sort();
+    paths
+        .iter()
+        .filter_map(|p| se3et_data::threedmatch::read_fragment(p).ok())
+        .map(|points| fragment_stats(&points, config).expect("stats of a real fragment"))
+        .collect()
+}
+
+/// Mean, min and max of `f` over `stats`, as `mean [min, max]`.
+fn summary(stats: &[FragmentStats], f: impl Fn(&FragmentStats) -> f64) -> String {
+    if stats.is_empty() {
+        return "-".into();
+    }
+    let values: Vec<f64> = stats.iter().map(f).collect();
+    let mean = values.iter().sum::<f64>() / values.len() as f64;
+    let lo = values.iter().copied().fold(f64::INFINITY, f64::min);
+    let hi = values.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let digits = if mean.abs() >= 100.0 { 0 } else { 3 };
+    format!("{mean:.digits$} [{lo:.digits$}, {hi:.digits$}]")
+}
+
+fn mean_descriptor(stats: &[FragmentStats]) -> Vec<f64> {
+    let mut mean = vec![0.0; stats.first().map_or(0, |s| s.fpfh_mean.len())];
+    for s in stats {
+        for (m, x) in mean.iter_mut().zip(&s.fpfh_mean) {
+            *m += x / stats.len() as f64;
+        }
+    }
+    mean
+}
+
+fn l1(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| (x - y).abs()).sum()
+}
+
+fn print_stats_table(real: &[FragmentStats], synthetic: &[FragmentStats]) {
+    println!(
+        "\nfragment statistics (FragmentStatsConfig defaults), mean [min, max] over {} real and {} synthetic fragments",
+        real.len(),
+        synthetic.len()
+    );
+    println!("| statistic | real | synthetic |");
+    println!("| --- | --- | --- |");
+    let row = |name: &str, f: &dyn Fn(&FragmentStats) -> f64| {
+        println!("| {name} | {} | {} |", summary(real, f), summary(synthetic, f));
+    };
+    row("points at 2.5 cm", &|s| s.num_points as f64);
+    for k in 0..3 {
+        row(&format!("extent {} (m)", k + 1), &|s| s.extents_m[k]);
+    }
+    row("median range (m)", &|s| s.median_range_m);
+    for k in [1, 3, 5] {
+        row(&format!("share on largest {k} planes"), &|s| {
+            s.plane_shares[k - 1]
+        });
+    }
+    let mut lower = 0.0;
+    for (b, edge) in VARIATION_BIN_EDGES.iter().enumerate() {
+        row(&format!("variation in ({lower:.3}, {edge:.3}]"), &|s| {
+            s.variation_histogram[b]
+        });
+        lower = *edge;
+    }
+    row("mean surface variation", &|s| s.mean_variation);
+    row("normals on the dominant frame", &|s| s.frame_aligned_share);
+    row("FPFH entropy (bits)", &|s| s.fpfh_entropy_bits);
+    row("FPFH spread", &|s| s.fpfh_spread);
+    let real_mean = mean_descriptor(real);
+    row("FPFH mean: L1 to the real mean", &|s| l1(&s.fpfh_mean, &real_mean));
 }

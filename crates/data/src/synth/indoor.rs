@@ -16,6 +16,10 @@ use super::{
 };
 use crate::error::{DataError, Result};
 
+/// Version of the indoor generator: bumped whenever the same `(config, seed, scene)` gives other
+/// fragments, so a model card can name the data it was trained on.
+pub const INDOOR_GENERATOR_VERSION: u32 = 1;
+
 /// Settings of the indoor generator. Lengths in metres, angles in degrees where suffixed.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]

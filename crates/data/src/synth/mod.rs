@@ -7,6 +7,7 @@
 pub mod indoor;
 pub mod outdoor;
 pub mod raycast;
+pub mod realism;
 
 use std::collections::HashMap;
 use std::fmt::Write as _;
