@@ -200,7 +200,11 @@ fn real_fragment_stats(shared: &Path, config: &FragmentStatsConfig) -> Vec<Fragm
         .unwrap_or_default();
     if paths.is_empty() {
         let demo = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../data/demo");
-        println!("{} not found: real statistics from {}", fragments.display(), demo.display());
+        println!(
+            "{} not found: real statistics from {}",
+            fragments.display(),
+            demo.display()
+        );
         paths = vec![demo.join("ref.npy"), demo.join("src.npy")];
     }
     paths.sort();
@@ -247,7 +251,11 @@ fn print_stats_table(real: &[FragmentStats], synthetic: &[FragmentStats]) {
     println!("| statistic | real | synthetic |");
     println!("| --- | --- | --- |");
     let row = |name: &str, f: &dyn Fn(&FragmentStats) -> f64| {
-        println!("| {name} | {} | {} |", summary(real, f), summary(synthetic, f));
+        println!(
+            "| {name} | {} | {} |",
+            summary(real, f),
+            summary(synthetic, f)
+        );
     };
     row("points at 2.5 cm", &|s| s.num_points as f64);
     for k in 0..3 {
@@ -271,5 +279,7 @@ fn print_stats_table(real: &[FragmentStats], synthetic: &[FragmentStats]) {
     row("FPFH entropy (bits)", &|s| s.fpfh_entropy_bits);
     row("FPFH spread", &|s| s.fpfh_spread);
     let real_mean = mean_descriptor(real);
-    row("FPFH mean: L1 to the real mean", &|s| l1(&s.fpfh_mean, &real_mean));
+    row("FPFH mean: L1 to the real mean", &|s| {
+        l1(&s.fpfh_mean, &real_mean)
+    });
 }

@@ -85,7 +85,10 @@ fn render(points: &[[f32; 3]]) -> Vec<u8> {
         }
     }
     // One scale for all panels, so sizes compare across views and fragments of similar extent.
-    let span = (0..3).map(|k| hi[k] - lo[k]).fold(0.0f32, f32::max).max(1e-3);
+    let span = (0..3)
+        .map(|k| hi[k] - lo[k])
+        .fold(0.0f32, f32::max)
+        .max(1e-3);
     let scale = (PANEL - 8) as f32 / span;
     for (v, &(a, b, d)) in views.iter().enumerate() {
         // Far points first, so near ones are drawn over them.

@@ -8,9 +8,10 @@ use rand::rngs::StdRng;
 use rand_distr::{Distribution, Normal};
 use rayon::prelude::*;
 use se3et_cloud::voxel::{VoxelMode, voxel_subsample_points};
+use se3et_registration::normals::{NeighborSearch, PointIndex};
 use serde::{Deserialize, Serialize};
 
-use super::raycast::{Primitive, Scene};
+pub use super::room::Room;
 use super::{
     OVERLAP_RADIUS_3DMATCH_M, SyntheticScene, THREEDLOMATCH_MIN_OVERLAP, measure_pairs, sub_rng,
 };
@@ -18,7 +19,7 @@ use crate::error::{DataError, Result};
 
 /// Version of the indoor generator: bumped whenever the same `(config, seed, scene)` gives other
 /// fragments, so a model card can name the data it was trained on.
-pub const INDOOR_GENERATOR_VERSION: u32 = 1;
+pub const INDOOR_GENERATOR_VERSION: u32 = 2;
 
 /// Settings of the indoor generator. Lengths in metres, angles in degrees where suffixed.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -41,10 +42,44 @@ pub struct IndoorConfig {
     pub noise_base_m: f64,
     /// See `noise_base_m`.
     pub noise_quadratic: f64,
-    /// Share of pixels dropped at random (0.03).
+    /// Each scene's depth noise is the model above times a factor drawn log-uniformly from
+    /// `[noise_scale_min, noise_scale_max]` (0.7, 2.5).
+    pub noise_scale_min: f64,
+    /// See `noise_scale_min`.
+    pub noise_scale_max: f64,
+    /// Share of pixels dropped at random, drawn per scene from `[dropout, dropout_max]`
+    /// (0.02, 0.12).
     pub dropout: f64,
-    /// Pixels whose view ray meets the surface at `|cos| <` this are dropped (0.12).
+    /// See `dropout`.
+    pub dropout_max: f64,
+    /// Pixels whose view ray meets the surface at `|cos| <` a per-scene cut-off drawn from
+    /// `[grazing_cos_min, grazing_cos_max]` are dropped (0.05, 0.25).
     pub grazing_cos_min: f64,
+    /// See `grazing_cos_min`.
+    pub grazing_cos_max: f64,
+    /// Static depth distortion of the sensor (as a Kinect's): depth times
+    /// `1 + sum of 3 image-space cosines`, total amplitude drawn per scene from
+    /// `[0, distortion_max]` (0.012, relative).
+    pub distortion_max: f64,
+    /// Share of scenes whose depth is quantised in disparity (0.5), with a step of
+    /// `disparity_step_px` for a stereo baseline of `baseline_m` (Kinect: 1/8 px, 0.075 m).
+    pub quantized_share: f64,
+    /// See `quantized_share` (0.125 px).
+    pub disparity_step_px: f64,
+    /// See `quantized_share` (0.075 m).
+    pub baseline_m: f64,
+    /// Fusion misalignment: each frame's fusion pose drifts from the true one by a random walk
+    /// whose per-frame rotation step (degrees, std per axis) is drawn per scene from
+    /// `[0, drift_deg_max]` (0.1).
+    pub drift_deg_max: f64,
+    /// The translation step of the same walk, per axis, from `[0, drift_m_max]` (0.003 m).
+    pub drift_m_max: f64,
+    /// Fusion smoothing: after voxelisation each point moves this share of the way onto the
+    /// plane of its neighbours within `smoothing_radius_m`; the share is drawn per scene from
+    /// `[0, smoothing_max]` (0.5).
+    pub smoothing_max: f64,
+    /// See `smoothing_max` (0.05 m).
+    pub smoothing_radius_m: f64,
     /// Depth frames fused per fragment (50).
     pub frames_per_fragment: usize,
     /// Fragments per scene (10).
@@ -55,10 +90,20 @@ pub struct IndoorConfig {
     pub fragment_step_deg: f64,
     /// Voxel size of the fused fragments (0.025 m).
     pub voxel_size_m: f32,
-    /// Smallest room side (4.0 m).
+    /// Smallest room side (3.5 m).
     pub room_min_m: f64,
-    /// Largest room side (7.0 m).
+    /// Largest room side (6.5 m).
     pub room_max_m: f64,
+    /// Share of rooms with a plain rectangular footprint; the others are L-shaped, have a cut
+    /// corner or an angled wall (0.3).
+    pub rectangular_share: f64,
+    /// Share of rooms with an alcove in one wall (0.3).
+    pub alcove_share: f64,
+    /// Scales the number of objects (clutter on surfaces, floor items, wall fittings) and, by
+    /// its square root, of furniture pieces (1.5).
+    pub clutter_density: f64,
+    /// Free-standing furniture stops once a room has this many primitives (3000).
+    pub max_primitives: usize,
 }
 
 impl Default for IndoorConfig {
@@ -72,15 +117,31 @@ impl Default for IndoorConfig {
             max_depth_m: 4.0,
             noise_base_m: 0.0012,
             noise_quadratic: 0.0019,
-            dropout: 0.03,
-            grazing_cos_min: 0.12,
+            noise_scale_min: 0.7,
+            noise_scale_max: 2.5,
+            dropout: 0.02,
+            dropout_max: 0.12,
+            grazing_cos_min: 0.05,
+            grazing_cos_max: 0.25,
+            distortion_max: 0.012,
+            quantized_share: 0.5,
+            disparity_step_px: 0.125,
+            baseline_m: 0.075,
+            drift_deg_max: 0.1,
+            drift_m_max: 0.003,
+            smoothing_max: 0.5,
+            smoothing_radius_m: 0.05,
             frames_per_fragment: 50,
             num_fragments: 10,
             fragment_sweep_deg: 25.0,
             fragment_step_deg: 32.0,
             voxel_size_m: 0.025,
-            room_min_m: 4.0,
-            room_max_m: 7.0,
+            room_min_m: 3.5,
+            room_max_m: 6.5,
+            rectangular_share: 0.3,
+            alcove_share: 0.3,
+            clutter_density: 1.5,
+            max_primitives: 3000,
         }
     }
 }
@@ -139,24 +200,120 @@ impl IndoorConfig {
                 "need 3 <= min <= max",
             );
         }
-        if !(0.0..1.0).contains(&self.dropout) {
-            return bad("dropout", self.dropout.to_string(), "must be in [0, 1)");
+        let ranges = [
+            (
+                "noise_scale_min/max",
+                self.noise_scale_min,
+                self.noise_scale_max,
+                f64::INFINITY,
+            ),
+            ("dropout/dropout_max", self.dropout, self.dropout_max, 0.999),
+            (
+                "grazing_cos_min/max",
+                self.grazing_cos_min,
+                self.grazing_cos_max,
+                1.0,
+            ),
+        ];
+        for (name, lo, hi, limit) in ranges {
+            if !(lo >= 0.0 && lo <= hi && hi <= limit) {
+                return bad(
+                    name,
+                    format!("{lo}/{hi}"),
+                    "need 0 <= min <= max (and in range)",
+                );
+            }
+        }
+        if self.noise_scale_min <= 0.0 {
+            return bad(
+                "noise_scale_min",
+                self.noise_scale_min.to_string(),
+                "must be positive",
+            );
+        }
+        for (name, value, limit) in [
+            ("drift_deg_max", self.drift_deg_max, 10.0),
+            ("drift_m_max", self.drift_m_max, 0.1),
+            ("smoothing_max", self.smoothing_max, 1.0),
+            ("distortion_max", self.distortion_max, 0.1),
+            ("quantized_share", self.quantized_share, 1.0),
+            ("disparity_step_px", self.disparity_step_px, 10.0),
+            ("baseline_m", self.baseline_m, 1.0),
+            ("rectangular_share", self.rectangular_share, 1.0),
+            ("alcove_share", self.alcove_share, 1.0),
+            ("clutter_density", self.clutter_density, 10.0),
+        ] {
+            if !(0.0..=limit).contains(&value) {
+                return bad(name, value.to_string(), "out of range");
+            }
+        }
+        if not_positive(self.smoothing_radius_m) {
+            return bad(
+                "smoothing_radius_m",
+                self.smoothing_radius_m.to_string(),
+                "must be positive",
+            );
         }
         Ok(())
     }
 }
 
-/// A procedural room: its primitives and the camera path's centre.
-#[derive(Debug, Clone)]
-pub struct Room {
-    /// Solids (walls with openings, floor, ceiling, furniture, clutter), prepared for casting.
-    pub scene: Scene,
-    /// Room size `(x, y, z)`; the room spans `[0, size]`.
-    pub size: Vector3<f64>,
-    /// Centre of the camera path (horizontal).
-    pub path_centre: Point3<f64>,
-    /// Radius of the camera path.
-    pub path_radius: f64,
+/// The sensor and fusion settings of one scene, drawn from the ranges of [`IndoorConfig`].
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct SensorDraw {
+    /// Factor on the depth noise model.
+    pub noise_scale: f64,
+    /// Share of pixels dropped.
+    pub dropout: f64,
+    /// Grazing cut-off `|cos|`.
+    pub grazing_cos_min: f64,
+    /// Per-frame fusion drift: rotation std per axis (radians).
+    pub drift_rad: f64,
+    /// Per-frame fusion drift: translation std per axis (metres).
+    pub drift_m: f64,
+    /// Share of the way each fused point moves onto its local plane.
+    pub smoothing: f64,
+    /// Depth distortion modes `(amplitude, u frequency, v frequency, phase)`: depth is scaled
+    /// by `1 + sum a cos(fu u + fv v + phase)` (radians per pixel).
+    pub distortion: [[f64; 4]; 3],
+    /// Disparity quantisation step in pixels (0: none).
+    pub disparity_step_px: f64,
+}
+
+impl SensorDraw {
+    /// The draw of scene `scene` of `seed`.
+    pub fn generate(config: &IndoorConfig, seed: u64, scene: u64) -> Self {
+        let mut rng = sub_rng(seed, &[scene, 3]);
+        let (lo, hi) = (config.noise_scale_min.ln(), config.noise_scale_max.ln());
+        Self {
+            noise_scale: uniform(&mut rng, lo, hi).exp(),
+            dropout: uniform(&mut rng, config.dropout, config.dropout_max),
+            grazing_cos_min: uniform(&mut rng, config.grazing_cos_min, config.grazing_cos_max),
+            drift_rad: uniform(&mut rng, 0.0, config.drift_deg_max).to_radians(),
+            drift_m: uniform(&mut rng, 0.0, config.drift_m_max),
+            smoothing: uniform(&mut rng, 0.0, config.smoothing_max),
+            distortion: {
+                let total = uniform(&mut rng, 0.0, config.distortion_max);
+                [0.5, 0.3, 0.2].map(|share| {
+                    // Wavelengths of 150-600 px: a slow warp across the image.
+                    let wavelength = uniform(&mut rng, 150.0, 600.0);
+                    let angle = uniform(&mut rng, 0.0, TAU);
+                    let k = TAU / wavelength;
+                    [
+                        total * share,
+                        k * angle.cos(),
+                        k * angle.sin(),
+                        uniform(&mut rng, 0.0, TAU),
+                    ]
+                })
+            },
+            disparity_step_px: if rng.random::<f64>() < config.quantized_share {
+                config.disparity_step_px
+            } else {
+                0.0
+            },
+        }
+    }
 }
 
 /// True for zero, negative and NaN values.
@@ -166,409 +323,6 @@ pub(crate) fn not_positive(x: f64) -> bool {
 
 fn uniform(rng: &mut StdRng, lo: f64, hi: f64) -> f64 {
     lo + (hi - lo) * rng.random::<f64>()
-}
-
-fn aabb(min: [f64; 3], max: [f64; 3]) -> Primitive {
-    Primitive::Box {
-        center: Point3::new(
-            (min[0] + max[0]) / 2.0,
-            (min[1] + max[1]) / 2.0,
-            (min[2] + max[2]) / 2.0,
-        ),
-        half: Vector3::new(
-            (max[0] - min[0]) / 2.0,
-            (max[1] - min[1]) / 2.0,
-            (max[2] - min[2]) / 2.0,
-        ),
-        yaw: 0.0,
-    }
-}
-
-/// A yawed box given in a local frame at `origin` with `yaw`.
-fn local_box(origin: &Point3<f64>, yaw: f64, min: [f64; 3], max: [f64; 3]) -> Primitive {
-    let (s, c) = yaw.sin_cos();
-    let cx = (min[0] + max[0]) / 2.0;
-    let cy = (min[1] + max[1]) / 2.0;
-    Primitive::Box {
-        center: Point3::new(
-            origin.x + c * cx - s * cy,
-            origin.y + s * cx + c * cy,
-            origin.z + (min[2] + max[2]) / 2.0,
-        ),
-        half: Vector3::new(
-            (max[0] - min[0]) / 2.0,
-            (max[1] - min[1]) / 2.0,
-            (max[2] - min[2]) / 2.0,
-        ),
-        yaw,
-    }
-}
-
-fn local_cylinder(
-    origin: &Point3<f64>,
-    yaw: f64,
-    x: f64,
-    y: f64,
-    z: f64,
-    radius: f64,
-    height: f64,
-) -> Primitive {
-    let (s, c) = yaw.sin_cos();
-    Primitive::Cylinder {
-        base: Point3::new(
-            origin.x + c * x - s * y,
-            origin.y + s * x + c * y,
-            origin.z + z,
-        ),
-        radius,
-        height,
-    }
-}
-
-/// One wall along `u` in `[0, length]` with openings `(u0, u1, z0, z1)`, mapped to world boxes by `place`.
-fn wall_with_openings(
-    length: f64,
-    height: f64,
-    openings: &[(f64, f64, f64, f64)],
-    place: impl Fn(f64, f64, f64, f64) -> Primitive,
-) -> Vec<Primitive> {
-    let mut out = Vec::new();
-    let mut u = 0.0;
-    for &(u0, u1, z0, z1) in openings {
-        if u0 > u {
-            out.push(place(u, u0, 0.0, height));
-        }
-        if z0 > 0.0 {
-            out.push(place(u0, u1, 0.0, z0));
-        }
-        if z1 < height {
-            out.push(place(u0, u1, z1, height));
-        }
-        u = u1;
-    }
-    if u < length {
-        out.push(place(u, length, 0.0, height));
-    }
-    out
-}
-
-impl Room {
-    /// Builds room `index` of `seed`.
-    pub fn generate(config: &IndoorConfig, seed: u64, index: u64) -> Self {
-        let mut rng = sub_rng(seed, &[index, 0]);
-        let size = Vector3::new(
-            uniform(&mut rng, config.room_min_m, config.room_max_m),
-            uniform(&mut rng, config.room_min_m, config.room_max_m),
-            uniform(&mut rng, 2.5, 3.0),
-        );
-        let t = 0.1;
-        let mut prims = vec![
-            aabb([-t, -t, -t], [size.x + t, size.y + t, 0.0]),
-            aabb([-t, -t, size.z], [size.x + t, size.y + t, size.z + t]),
-        ];
-        // Four walls: 0/1 at y = 0 / y = size.y (along x), 2/3 at x = 0 / x = size.x (along y).
-        for wall in 0..4 {
-            let length = if wall < 2 { size.x } else { size.y };
-            let mut openings = Vec::new();
-            let num_openings = rng.random_range(0..3usize);
-            for _ in 0..num_openings {
-                let is_door = rng.random::<f64>() < 0.5;
-                let width = if is_door {
-                    uniform(&mut rng, 0.8, 1.0)
-                } else {
-                    uniform(&mut rng, 0.8, 1.6)
-                };
-                let u0 = uniform(&mut rng, 0.3, (length - width - 0.3).max(0.31));
-                let (z0, z1) = if is_door {
-                    (0.0, 2.05)
-                } else {
-                    (uniform(&mut rng, 0.8, 1.0), uniform(&mut rng, 1.8, 2.2))
-                };
-                let candidate = (u0, u0 + width, z0, z1);
-                if openings.iter().all(|o: &(f64, f64, f64, f64)| {
-                    candidate.1 + 0.2 < o.0 || candidate.0 > o.1 + 0.2
-                }) {
-                    openings.push(candidate);
-                }
-            }
-            openings.sort_by(|a, b| a.0.total_cmp(&b.0));
-            let place = |u0: f64, u1: f64, z0: f64, z1: f64| match wall {
-                0 => aabb([u0, -t, z0], [u1, 0.0, z1]),
-                1 => aabb([u0, size.y, z0], [u1, size.y + t, z1]),
-                2 => aabb([-t, u0, z0], [0.0, u1, z1]),
-                _ => aabb([size.x, u0, z0], [size.x + t, u1, z1]),
-            };
-            prims.extend(wall_with_openings(length, size.z, &openings, place));
-            // Behind a door: the far wall of a corridor, so the opening shows depth.
-            for &(u0, u1, z0, _) in &openings {
-                if z0 == 0.0 {
-                    let d = 1.5;
-                    prims.push(match wall {
-                        0 => aabb([u0 - 1.0, -d - t, 0.0], [u1 + 1.0, -d, size.z]),
-                        1 => aabb(
-                            [u0 - 1.0, size.y + d, 0.0],
-                            [u1 + 1.0, size.y + d + t, size.z],
-                        ),
-                        2 => aabb([-d - t, u0 - 1.0, 0.0], [-d, u1 + 1.0, size.z]),
-                        _ => aabb(
-                            [size.x + d, u0 - 1.0, 0.0],
-                            [size.x + d + t, u1 + 1.0, size.z],
-                        ),
-                    });
-                }
-            }
-        }
-        let path_centre = Point3::new(size.x / 2.0, size.y / 2.0, 0.0);
-        let path_radius = uniform(&mut rng, 0.3, 0.6);
-        let keep_out = path_radius + 0.6;
-        let num_furniture = rng.random_range(5..10usize);
-        let mut placed = 0;
-        let mut tries = 0;
-        while placed < num_furniture && tries < 200 {
-            tries += 1;
-            let against_wall = rng.random::<f64>() < 0.6;
-            let (origin, yaw) = if against_wall {
-                let wall = rng.random_range(0..4usize);
-                let (x, y, yaw) = match wall {
-                    0 => (uniform(&mut rng, 0.5, size.x - 0.5), 0.05, 0.0),
-                    1 => (uniform(&mut rng, 0.5, size.x - 0.5), size.y - 0.05, PI),
-                    2 => (0.05, uniform(&mut rng, 0.5, size.y - 0.5), -PI / 2.0),
-                    _ => (
-                        size.x - 0.05,
-                        uniform(&mut rng, 0.5, size.y - 0.5),
-                        PI / 2.0,
-                    ),
-                };
-                (Point3::new(x, y, 0.0), yaw)
-            } else {
-                let p = Point3::new(
-                    uniform(&mut rng, 0.6, size.x - 0.6),
-                    uniform(&mut rng, 0.6, size.y - 0.6),
-                    0.0,
-                );
-                (p, uniform(&mut rng, 0.0, TAU))
-            };
-            if (origin - path_centre).norm() < keep_out + 0.5 {
-                continue;
-            }
-            placed += 1;
-            furniture(&mut prims, &mut rng, &origin, yaw, against_wall);
-        }
-        // Floor clutter.
-        for _ in 0..rng.random_range(4..10usize) {
-            let p = Point3::new(
-                uniform(&mut rng, 0.2, size.x - 0.2),
-                uniform(&mut rng, 0.2, size.y - 0.2),
-                0.0,
-            );
-            if (p - path_centre).norm() < keep_out {
-                continue;
-            }
-            clutter(&mut prims, &mut rng, &p);
-        }
-        Room {
-            scene: Scene::new(prims),
-            size,
-            path_centre,
-            path_radius,
-        }
-    }
-}
-
-/// Small objects standing on a surface at `p`.
-fn clutter(prims: &mut Vec<Primitive>, rng: &mut StdRng, p: &Point3<f64>) {
-    if rng.random::<f64>() < 0.5 {
-        let (w, d, h) = (
-            uniform(rng, 0.08, 0.4),
-            uniform(rng, 0.08, 0.4),
-            uniform(rng, 0.05, 0.4),
-        );
-        prims.push(local_box(
-            p,
-            uniform(rng, 0.0, TAU),
-            [-w / 2.0, -d / 2.0, 0.0],
-            [w / 2.0, d / 2.0, h],
-        ));
-    } else {
-        prims.push(Primitive::Cylinder {
-            base: *p,
-            radius: uniform(rng, 0.03, 0.15),
-            height: uniform(rng, 0.08, 0.45),
-        });
-    }
-}
-
-/// One piece of furniture built from boxes and cylinders, local +y pointing into the room.
-fn furniture(
-    prims: &mut Vec<Primitive>,
-    rng: &mut StdRng,
-    o: &Point3<f64>,
-    yaw: f64,
-    against_wall: bool,
-) {
-    let kind = rng.random_range(0..6usize);
-    match kind {
-        // Table with legs and things on it.
-        0 => {
-            let (w, d, h) = (
-                uniform(rng, 0.8, 1.6),
-                uniform(rng, 0.6, 0.9),
-                uniform(rng, 0.70, 0.78),
-            );
-            let y0 = if against_wall { 0.0 } else { -d / 2.0 };
-            prims.push(local_box(
-                o,
-                yaw,
-                [-w / 2.0, y0, h - 0.04],
-                [w / 2.0, y0 + d, h],
-            ));
-            for (sx, sy) in [(-1.0, 0.0), (1.0, 0.0), (-1.0, 1.0), (1.0, 1.0)] {
-                let x = sx * (w / 2.0 - 0.05);
-                let y = y0 + 0.05 + sy * (d - 0.1);
-                prims.push(local_cylinder(o, yaw, x, y, 0.0, 0.025, h - 0.04));
-            }
-            for _ in 0..rng.random_range(1..4usize) {
-                let (s, c) = yaw.sin_cos();
-                let (lx, ly) = (
-                    uniform(rng, -w / 2.0 + 0.1, w / 2.0 - 0.1),
-                    uniform(rng, y0 + 0.1, y0 + d - 0.1),
-                );
-                let p = Point3::new(o.x + c * lx - s * ly, o.y + s * lx + c * ly, h);
-                clutter(prims, rng, &p);
-            }
-        }
-        // Chair.
-        1 => {
-            let s = uniform(rng, 0.4, 0.5);
-            let y0 = if against_wall { 0.05 } else { -s / 2.0 };
-            prims.push(local_box(
-                o,
-                yaw,
-                [-s / 2.0, y0, 0.43],
-                [s / 2.0, y0 + s, 0.47],
-            ));
-            prims.push(local_box(
-                o,
-                yaw,
-                [-s / 2.0, y0, 0.47],
-                [s / 2.0, y0 + 0.04, 0.47 + uniform(rng, 0.35, 0.5)],
-            ));
-            for (sx, sy) in [(-1.0, 0.0), (1.0, 0.0), (-1.0, 1.0), (1.0, 1.0)] {
-                prims.push(local_cylinder(
-                    o,
-                    yaw,
-                    sx * (s / 2.0 - 0.03),
-                    y0 + 0.03 + sy * (s - 0.06),
-                    0.0,
-                    0.018,
-                    0.43,
-                ));
-            }
-        }
-        // Cabinet.
-        2 => {
-            let (w, d, h) = (
-                uniform(rng, 0.6, 1.4),
-                uniform(rng, 0.35, 0.6),
-                uniform(rng, 0.8, 2.0),
-            );
-            prims.push(local_box(o, yaw, [-w / 2.0, 0.0, 0.0], [w / 2.0, d, h]));
-            if rng.random::<f64>() < 0.5 {
-                prims.push(local_box(
-                    o,
-                    yaw,
-                    [-0.1, d, h * 0.4],
-                    [0.1, d + 0.03, h * 0.4 + 0.03],
-                ));
-            }
-        }
-        // Open shelf: two sides, a back and boards with objects.
-        3 => {
-            let (w, d, h) = (
-                uniform(rng, 0.8, 1.5),
-                uniform(rng, 0.3, 0.45),
-                uniform(rng, 1.2, 2.1),
-            );
-            prims.push(local_box(
-                o,
-                yaw,
-                [-w / 2.0, 0.0, 0.0],
-                [-w / 2.0 + 0.03, d, h],
-            ));
-            prims.push(local_box(
-                o,
-                yaw,
-                [w / 2.0 - 0.03, 0.0, 0.0],
-                [w / 2.0, d, h],
-            ));
-            prims.push(local_box(o, yaw, [-w / 2.0, 0.0, 0.0], [w / 2.0, 0.02, h]));
-            let boards = rng.random_range(3..6usize);
-            for b in 0..boards {
-                let z = h * b as f64 / (boards - 1) as f64;
-                prims.push(local_box(
-                    o,
-                    yaw,
-                    [-w / 2.0, 0.0, (z - 0.02).max(0.0)],
-                    [w / 2.0, d, z.max(0.02)],
-                ));
-                if b + 1 < boards && rng.random::<f64>() < 0.7 {
-                    let (s, c) = yaw.sin_cos();
-                    let lx = uniform(rng, -w / 2.0 + 0.15, w / 2.0 - 0.15);
-                    let ly = d / 2.0;
-                    clutter(
-                        prims,
-                        rng,
-                        &Point3::new(o.x + c * lx - s * ly, o.y + s * lx + c * ly, z),
-                    );
-                }
-            }
-        }
-        // Sofa or bed.
-        4 => {
-            let (w, d) = (uniform(rng, 1.4, 2.2), uniform(rng, 0.8, 1.6));
-            prims.push(local_box(
-                o,
-                yaw,
-                [-w / 2.0, 0.0, 0.0],
-                [w / 2.0, d, uniform(rng, 0.35, 0.5)],
-            ));
-            prims.push(local_box(
-                o,
-                yaw,
-                [-w / 2.0, 0.0, 0.0],
-                [w / 2.0, 0.2, uniform(rng, 0.7, 1.0)],
-            ));
-            if rng.random::<f64>() < 0.6 {
-                prims.push(local_box(
-                    o,
-                    yaw,
-                    [-w / 2.0, 0.0, 0.0],
-                    [-w / 2.0 + 0.18, d, 0.6],
-                ));
-                prims.push(local_box(
-                    o,
-                    yaw,
-                    [w / 2.0 - 0.18, 0.0, 0.0],
-                    [w / 2.0, d, 0.6],
-                ));
-            }
-        }
-        // Floor lamp or plant: pole and a wide top.
-        _ => {
-            let h = uniform(rng, 1.0, 1.8);
-            prims.push(local_cylinder(o, yaw, 0.0, 0.3, 0.0, 0.15, 0.03));
-            prims.push(local_cylinder(o, yaw, 0.0, 0.3, 0.0, 0.015, h));
-            prims.push(local_cylinder(
-                o,
-                yaw,
-                0.0,
-                0.3,
-                h,
-                uniform(rng, 0.12, 0.3),
-                uniform(rng, 0.15, 0.35),
-            ));
-        }
-    }
 }
 
 /// `world_from_camera` for a camera at `position` looking along yaw/pitch (OpenCV axes: x right,
@@ -610,8 +364,9 @@ fn fragment_trajectory(
                 0.0
             };
             let yaw = yaw0 + s * sweep;
-            // The camera walks around the path circle behind its view direction, slowly.
-            let walk = yaw + PI + 0.3 * (phase + s).sin();
+            // The camera walks around the path circle ahead of its view direction, slowly, so it
+            // stands 1-3 m from what it sees, as a hand-held scan.
+            let walk = yaw + 0.3 * (phase + s).sin();
             let position = Point3::new(
                 room.path_centre.x + room.path_radius * walk.cos(),
                 room.path_centre.y + room.path_radius * walk.sin(),
@@ -626,6 +381,7 @@ fn fragment_trajectory(
 /// Ray-casts one depth frame; points in the camera frame.
 fn render_frame(
     config: &IndoorConfig,
+    sensor: &SensorDraw,
     room: &Room,
     world_from_camera: &Isometry3<f64>,
     rng: &mut StdRng,
@@ -636,11 +392,19 @@ fn render_frame(
     let cy = (config.image_height as f64 - 1.0) / 2.0;
     let origin = Point3::from(world_from_camera.translation.vector);
     let rot = world_from_camera.rotation;
+    // Only what the view cone (half the image diagonal) can reach is cast against.
+    let half_diagonal = (cx.hypot(cy) + 1.0) / config.focal_px;
+    let visible = room.scene.cone_subset(
+        &origin,
+        &(rot * Vector3::z()),
+        half_diagonal.atan(),
+        config.max_depth_m * (1.0 + half_diagonal * half_diagonal).sqrt(),
+    );
     let normal01 = Normal::new(0.0, 1.0).unwrap_or_else(|_| unreachable!("unit normal is valid"));
     let mut points = Vec::new();
     for v in (dv..config.image_height).step_by(stride) {
         for u in (du..config.image_width).step_by(stride) {
-            if rng.random::<f64>() < config.dropout {
+            if rng.random::<f64>() < sensor.dropout {
                 continue;
             }
             let ray_cam = Vector3::new(
@@ -650,20 +414,29 @@ fn render_frame(
             );
             let len = ray_cam.norm();
             let dir = rot * (ray_cam / len);
-            let Some(hit) = room
-                .scene
-                .cast(&origin, &dir, 1e-6, config.max_depth_m * len)
-            else {
+            let Some(hit) = visible.cast(&origin, &dir, 1e-6, config.max_depth_m * len) else {
                 continue;
             };
-            let z = hit.distance / len;
+            let warp: f64 = sensor
+                .distortion
+                .iter()
+                .map(|[a, fu, fv, phase]| a * (fu * u as f64 + fv * v as f64 + phase).cos())
+                .sum();
+            let mut z = hit.distance / len * (1.0 + warp);
+            if sensor.disparity_step_px > 0.0 {
+                let focal_baseline = config.focal_px * config.baseline_m;
+                let disparity = (focal_baseline / z / sensor.disparity_step_px).round()
+                    * sensor.disparity_step_px;
+                z = focal_baseline / disparity.max(sensor.disparity_step_px);
+            }
             if z < config.min_depth_m
                 || z > config.max_depth_m
-                || hit.normal.dot(&dir).abs() < config.grazing_cos_min
+                || hit.normal.dot(&dir).abs() < sensor.grazing_cos_min
             {
                 continue;
             }
-            let sigma = config.noise_base_m + config.noise_quadratic * (z - 0.4).powi(2);
+            let sigma = sensor.noise_scale
+                * (config.noise_base_m + config.noise_quadratic * (z - 0.4).powi(2));
             let z_noisy = z + sigma * normal01.sample(rng);
             let p = ray_cam * z_noisy;
             points.push([p.x, p.y, p.z]);
@@ -672,9 +445,76 @@ fn render_frame(
     points
 }
 
-/// Fuses the frames of one fragment into its first camera's frame and voxelises.
+/// The fusion error of every frame of a fragment: `true_from_fused` poses of a random walk
+/// that starts at the identity (the fragment frame is exact).
+fn fusion_drift(sensor: &SensorDraw, frames: usize, rng: &mut StdRng) -> Vec<Isometry3<f64>> {
+    let normal01 = Normal::new(0.0, 1.0).unwrap_or_else(|_| unreachable!("unit normal is valid"));
+    let mut step = || {
+        Vector3::new(
+            normal01.sample(rng),
+            normal01.sample(rng),
+            normal01.sample(rng),
+        )
+    };
+    let mut walk = Isometry3::identity();
+    (0..frames)
+        .map(|f| {
+            if f > 0 {
+                let (r, t) = (step() * sensor.drift_rad, step() * sensor.drift_m);
+                walk = Isometry3::new(t, r) * walk;
+            }
+            walk
+        })
+        .collect()
+}
+
+/// Moves every point `share` of the way onto the least-squares plane of its neighbours within
+/// `radius_m` (at least 5 of them): the surface smoothing of a TSDF fusion.
+///
+/// # Errors
+/// [`DataError::Registration`] for non-finite points.
+pub fn smooth_onto_local_planes(
+    points: &[[f32; 3]],
+    radius_m: f64,
+    share: f64,
+) -> Result<Vec<[f32; 3]>> {
+    if share == 0.0 || points.is_empty() {
+        return Ok(points.to_vec());
+    }
+    let index = PointIndex::new(points)?;
+    let search = NeighborSearch::Radius { radius_m };
+    Ok(index
+        .points()
+        .par_iter()
+        .map_init(Vec::new, |neighbors, p| {
+            index.search(p, &search, neighbors);
+            let q = Vector3::from(*p);
+            if neighbors.len() < 5 {
+                return [q.x as f32, q.y as f32, q.z as f32];
+            }
+            let at = |j: u32| Vector3::from(index.points()[j as usize]);
+            let mean = neighbors.iter().map(|&(j, _)| at(j)).sum::<Vector3<f64>>()
+                / neighbors.len() as f64;
+            let cov = neighbors
+                .iter()
+                .map(|&(j, _)| (at(j) - mean) * (at(j) - mean).transpose())
+                .sum::<Matrix3<f64>>();
+            let eigen = cov.symmetric_eigen();
+            let normal = eigen
+                .eigenvectors
+                .column(eigen.eigenvalues.imin())
+                .into_owned();
+            let moved = q - share * (q - mean).dot(&normal) * normal;
+            [moved.x as f32, moved.y as f32, moved.z as f32]
+        })
+        .collect())
+}
+
+/// Fuses the frames of one fragment into its first camera's frame (each frame at its drifted
+/// fusion pose), voxelises and smooths.
 fn render_fragment(
     config: &IndoorConfig,
+    sensor: &SensorDraw,
     room: &Room,
     seed: u64,
     scene: u64,
@@ -682,15 +522,17 @@ fn render_fragment(
 ) -> Result<(Vec<[f32; 3]>, Isometry3<f64>)> {
     let mut rng = sub_rng(seed, &[scene, 1, fragment as u64]);
     let poses = fragment_trajectory(config, room, &mut rng, fragment);
+    let drift = fusion_drift(sensor, poses.len(), &mut rng);
     let world_from_fragment = poses[0];
     let fragment_from_world = world_from_fragment.inverse();
     let frames: Vec<Vec<[f32; 3]>> = poses
         .par_iter()
+        .zip(&drift)
         .enumerate()
-        .map(|(f, pose)| {
+        .map(|(f, (pose, true_from_fused))| {
             let mut frame_rng = sub_rng(seed, &[scene, 2, fragment as u64, f as u64]);
-            let to_fragment = fragment_from_world * pose;
-            render_frame(config, room, pose, &mut frame_rng)
+            let to_fragment = fragment_from_world * pose * true_from_fused;
+            render_frame(config, sensor, room, pose, &mut frame_rng)
                 .into_iter()
                 .map(|p| {
                     let q = to_fragment * Point3::new(p[0], p[1], p[2]);
@@ -701,6 +543,7 @@ fn render_fragment(
         .collect();
     let all: Vec<[f32; 3]> = frames.concat();
     let points = voxel_subsample_points(&all, config.voxel_size_m, VoxelMode::Centroid)?;
+    let points = smooth_onto_local_planes(&points, config.smoothing_radius_m, sensor.smoothing)?;
     Ok((points, world_from_fragment))
 }
 
@@ -711,9 +554,10 @@ fn render_fragment(
 pub fn generate_scene(config: &IndoorConfig, seed: u64, scene: usize) -> Result<SyntheticScene> {
     config.validate()?;
     let room = Room::generate(config, seed, scene as u64);
+    let sensor = SensorDraw::generate(config, seed, scene as u64);
     let rendered: Vec<(Vec<[f32; 3]>, Isometry3<f64>)> = (0..config.num_fragments)
         .into_par_iter()
-        .map(|k| render_fragment(config, &room, seed, scene as u64, k))
+        .map(|k| render_fragment(config, &sensor, &room, seed, scene as u64, k))
         .collect::<Result<_>>()?;
     let (fragments, poses): (Vec<_>, Vec<_>) = rendered.into_iter().unzip();
     if let Some(k) = fragments.iter().position(|f| f.len() < 100) {
@@ -787,8 +631,18 @@ mod tests {
             0.7,
             -0.2,
         );
+        let sensor = SensorDraw {
+            noise_scale: 0.0,
+            dropout: 0.0,
+            grazing_cos_min: 0.1,
+            drift_rad: 0.0,
+            drift_m: 0.0,
+            smoothing: 0.0,
+            distortion: [[0.0; 4]; 3],
+            disparity_step_px: 0.0,
+        };
         let mut rng = sub_rng(1, &[]);
-        let points = render_frame(&config, &room, &pose, &mut rng);
+        let points = render_frame(&config, &sensor, &room, &pose, &mut rng);
         assert!(points.len() > 200);
         for p in &points {
             assert!(p[2] >= config.min_depth_m - 1e-9 && p[2] <= config.max_depth_m + 1e-9);
@@ -880,6 +734,96 @@ mod tests {
     }
 
     #[test]
+    fn sensor_draws_stay_in_their_ranges_and_vary_by_scene() {
+        let config = IndoorConfig::default();
+        let draws: Vec<SensorDraw> = (0..50)
+            .map(|k| SensorDraw::generate(&config, 3, k))
+            .collect();
+        for d in &draws {
+            assert!((config.noise_scale_min..=config.noise_scale_max).contains(&d.noise_scale));
+            assert!((config.dropout..=config.dropout_max).contains(&d.dropout));
+            assert!((config.grazing_cos_min..=config.grazing_cos_max).contains(&d.grazing_cos_min));
+            assert!(
+                d.drift_rad <= config.drift_deg_max.to_radians() && d.drift_m <= config.drift_m_max
+            );
+            assert!((0.0..=config.smoothing_max).contains(&d.smoothing));
+        }
+        assert_eq!(draws[7], SensorDraw::generate(&config, 3, 7));
+        let (lo, hi) = draws.iter().fold((f64::INFINITY, 0.0f64), |(lo, hi), d| {
+            (lo.min(d.noise_scale), hi.max(d.noise_scale))
+        });
+        assert!(lo < 0.9 && hi > 1.8, "noise scales {lo}..{hi}");
+    }
+
+    #[test]
+    fn fusion_drift_starts_exact_and_walks_away() {
+        let sensor = SensorDraw {
+            noise_scale: 1.0,
+            dropout: 0.0,
+            grazing_cos_min: 0.1,
+            drift_rad: 0.001,
+            drift_m: 0.001,
+            smoothing: 0.0,
+            distortion: [[0.0; 4]; 3],
+            disparity_step_px: 0.0,
+        };
+        let walk = fusion_drift(&sensor, 50, &mut sub_rng(2, &[]));
+        assert_eq!(walk[0], Isometry3::identity());
+        let last = walk[49].translation.vector.norm();
+        // A 49-step walk of std 1 mm per axis: about 12 mm, far from 0 and from 49 * 1.7 mm.
+        assert!(last > 0.002 && last < 0.05, "{last}");
+        let still = SensorDraw {
+            drift_rad: 0.0,
+            drift_m: 0.0,
+            ..sensor
+        };
+        assert!(
+            fusion_drift(&still, 10, &mut sub_rng(2, &[]))
+                .iter()
+                .all(|t| *t == Isometry3::identity())
+        );
+    }
+
+    #[test]
+    fn smoothing_pulls_noisy_points_onto_their_plane() {
+        let normal01 = Normal::new(0.0, 0.004).unwrap();
+        let mut rng = sub_rng(9, &[]);
+        let points: Vec<[f32; 3]> = (0..40)
+            .flat_map(|i| (0..40).map(move |j| (i, j)))
+            .map(|(i, j)| {
+                [
+                    i as f32 * 0.025,
+                    j as f32 * 0.025,
+                    1.0 + normal01.sample(&mut rng) as f32,
+                ]
+            })
+            .collect();
+        let rms = |p: &[[f32; 3]]| {
+            (p.iter().map(|q| f64::from(q[2] - 1.0).powi(2)).sum::<f64>() / p.len() as f64).sqrt()
+        };
+        let full = smooth_onto_local_planes(&points, 0.05, 1.0).unwrap();
+        assert!(
+            rms(&full) < 0.4 * rms(&points),
+            "{} vs {}",
+            rms(&full),
+            rms(&points)
+        );
+        let half = smooth_onto_local_planes(&points, 0.05, 0.5).unwrap();
+        assert!(rms(&half) < rms(&points) && rms(&half) > rms(&full));
+        assert_eq!(
+            smooth_onto_local_planes(&points, 0.05, 0.0).unwrap(),
+            points
+        );
+        // Points move along the plane's normal (z), up to the fit's tilt.
+        let (mut across, mut along) = (0.0, 0.0);
+        for (a, b) in points.iter().zip(&full) {
+            across += f64::from((a[0] - b[0]).abs() + (a[1] - b[1]).abs());
+            along += f64::from((a[2] - b[2]).abs());
+        }
+        assert!(across < 0.2 * along, "{across} vs {along}");
+    }
+
+    #[test]
     fn invalid_config_is_a_typed_error() {
         let config = IndoorConfig {
             num_fragments: 1,
@@ -889,5 +833,30 @@ mod tests {
             generate_scene(&config, 0, 0),
             Err(DataError::InvalidConfig { .. })
         ));
+        for config in [
+            IndoorConfig {
+                dropout_max: 0.01,
+                ..IndoorConfig::default()
+            },
+            IndoorConfig {
+                noise_scale_min: 0.0,
+                ..IndoorConfig::default()
+            },
+            IndoorConfig {
+                smoothing_max: 1.5,
+                ..IndoorConfig::default()
+            },
+        ] {
+            assert!(matches!(
+                config.validate(),
+                Err(DataError::InvalidConfig { .. })
+            ));
+        }
+        // Configs written before the sensor and room variation still load (defaults fill in).
+        let old: IndoorConfig =
+            serde_json::from_str(r#"{"pixel_stride": 16, "dropout": 0.03, "room_max_m": 6.0}"#)
+                .unwrap();
+        assert_eq!(old.dropout_max, IndoorConfig::default().dropout_max);
+        assert!(old.validate().is_ok());
     }
 }

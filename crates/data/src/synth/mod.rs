@@ -8,6 +8,7 @@ pub mod indoor;
 pub mod outdoor;
 pub mod raycast;
 pub mod realism;
+mod room;
 
 use std::collections::HashMap;
 use std::fmt::Write as _;

@@ -693,7 +693,10 @@ mod tests {
             }
             let whole = scene.cast(&apex, &dir, 1e-6, 4.0).map(|h| h.distance);
             hits += usize::from(whole.is_some());
-            assert_eq!(whole, subset.cast(&apex, &dir, 1e-6, 4.0).map(|h| h.distance));
+            assert_eq!(
+                whole,
+                subset.cast(&apex, &dir, 1e-6, 4.0).map(|h| h.distance)
+            );
         }
         assert!(hits > 500);
     }

@@ -274,7 +274,11 @@ fn frame_aligned_share(first: &Vector3<f64>, normals: &[Vector3<f64>], tolerance
     let third = first.cross(&second);
     let hits = normals
         .iter()
-        .filter(|n| [first, &second, &third].iter().any(|axis| n.dot(axis).abs() > cos_tol))
+        .filter(|n| {
+            [first, &second, &third]
+                .iter()
+                .any(|axis| n.dot(axis).abs() > cos_tol)
+        })
         .count();
     hits as f64 / normals.len() as f64
 }
@@ -394,8 +398,20 @@ mod tests {
         // (no neighbourhood spans two planes): 3600 + 2400 + 1600 points, one per voxel.
         let h = 0.0125;
         let mut points = grid([h, h, h], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], 60, 60);
-        points.extend(grid([0.1125, h, 0.1125], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0], 60, 40));
-        points.extend(grid([h, 0.1125, 0.1125], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0], 40, 40));
+        points.extend(grid(
+            [0.1125, h, 0.1125],
+            [1.0, 0.0, 0.0],
+            [0.0, 0.0, 1.0],
+            60,
+            40,
+        ));
+        points.extend(grid(
+            [h, 0.1125, 0.1125],
+            [0.0, 1.0, 0.0],
+            [0.0, 0.0, 1.0],
+            40,
+            40,
+        ));
         let stats = fragment_stats(&points, &FragmentStatsConfig::default()).unwrap();
         assert_eq!(stats.num_points, 7600);
         assert_eq!(stats.plane_shares.len(), 5);

@@ -59,62 +59,65 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         )
         .context("progress template")?,
     );
-    let (scenes, gt_source, config_json): (Vec<SyntheticScene>, &str, String) = match args.kind {
-        Kind::Indoor => {
-            let mut config = indoor::IndoorConfig::default();
-            if let Some(n) = args.fragments_per_scene {
-                config.num_fragments = n;
+    let (scenes, gt_source, config_json, version): (Vec<SyntheticScene>, &str, String, String) =
+        match args.kind {
+            Kind::Indoor => {
+                let mut config = indoor::IndoorConfig::default();
+                if let Some(n) = args.fragments_per_scene {
+                    config.num_fragments = n;
+                }
+                if let Some(n) = args.frames_per_fragment {
+                    config.frames_per_fragment = n;
+                }
+                if let Some(n) = args.pixel_stride {
+                    config.pixel_stride = n;
+                }
+                config.validate()?;
+                let scenes = (0..args.scenes)
+                    .into_par_iter()
+                    .map(|k| {
+                        let scene = indoor::generate_scene(&config, args.seed, k);
+                        progress.inc(1);
+                        scene
+                    })
+                    .collect::<Result<Vec<_>, _>>()?;
+                (
+                    scenes,
+                    "synthetic indoor (exact)",
+                    serde_json::to_string_pretty(&config)?,
+                    indoor::INDOOR_GENERATOR_VERSION.to_string(),
+                )
             }
-            if let Some(n) = args.frames_per_fragment {
-                config.frames_per_fragment = n;
+            Kind::Outdoor => {
+                let mut config = outdoor::OutdoorConfig::default();
+                if let Some(n) = args.fragments_per_scene {
+                    config.num_scans = n;
+                }
+                if let Some(step) = args.azimuth_step_deg {
+                    config.azimuth_step_deg = step;
+                }
+                config.validate()?;
+                let scenes = (0..args.scenes)
+                    .into_par_iter()
+                    .map(|k| {
+                        let scene = outdoor::generate_scene(&config, args.seed, k);
+                        progress.inc(1);
+                        scene
+                    })
+                    .collect::<Result<Vec<_>, _>>()?;
+                (
+                    scenes,
+                    "synthetic outdoor (exact)",
+                    serde_json::to_string_pretty(&config)?,
+                    "null".to_string(),
+                )
             }
-            if let Some(n) = args.pixel_stride {
-                config.pixel_stride = n;
-            }
-            config.validate()?;
-            let scenes = (0..args.scenes)
-                .into_par_iter()
-                .map(|k| {
-                    let scene = indoor::generate_scene(&config, args.seed, k);
-                    progress.inc(1);
-                    scene
-                })
-                .collect::<Result<Vec<_>, _>>()?;
-            (
-                scenes,
-                "synthetic indoor (exact)",
-                serde_json::to_string_pretty(&config)?,
-            )
-        }
-        Kind::Outdoor => {
-            let mut config = outdoor::OutdoorConfig::default();
-            if let Some(n) = args.fragments_per_scene {
-                config.num_scans = n;
-            }
-            if let Some(step) = args.azimuth_step_deg {
-                config.azimuth_step_deg = step;
-            }
-            config.validate()?;
-            let scenes = (0..args.scenes)
-                .into_par_iter()
-                .map(|k| {
-                    let scene = outdoor::generate_scene(&config, args.seed, k);
-                    progress.inc(1);
-                    scene
-                })
-                .collect::<Result<Vec<_>, _>>()?;
-            (
-                scenes,
-                "synthetic outdoor (exact)",
-                serde_json::to_string_pretty(&config)?,
-            )
-        }
-    };
+        };
     progress.finish_and_clear();
     let csv = synth::write_layout(&args.out, &scenes, gt_source)?;
     let meta = args.out.join("synth.json");
     let meta_text = format!(
-        "{{\n  \"kind\": \"{:?}\",\n  \"seed\": {},\n  \"scenes\": {},\n  \"config\": {}\n}}\n",
+        "{{\n  \"kind\": \"{:?}\",\n  \"generator_version\": {version},\n  \"seed\": {},\n  \"scenes\": {},\n  \"config\": {}\n}}\n",
         args.kind, args.seed, args.scenes, config_json
     );
     std::fs::write(&meta, meta_text).with_context(|| format!("writing {}", meta.display()))?;
