@@ -127,7 +127,7 @@ pub fn fragment_stats(points: &[[f32; 3]], config: &FragmentStatsConfig) -> Resu
 
     let local = local_shapes(&points, config.variation_radius_m)?;
     let mut variation_histogram = vec![0.0; VARIATION_BIN_EDGES.len()];
-    let valid: Vec<&(f64, Vector3<f64>)> = local.iter().flatten().collect();
+    let valid: Vec<&LocalShape> = local.iter().flatten().collect();
     for (v, _) in &valid {
         let bin = VARIATION_BIN_EDGES
             .iter()
@@ -207,8 +207,11 @@ fn largest_planes(
     planes
 }
 
-/// Surface variation and PCA normal of every point over a radius; `None` below 5 neighbours.
-fn local_shapes(points: &[[f32; 3]], radius_m: f64) -> Result<Vec<Option<(f64, Vector3<f64>)>>> {
+/// Surface variation and PCA normal of one neighbourhood.
+type LocalShape = (f64, Vector3<f64>);
+
+/// [`LocalShape`] of every point over a radius; `None` below 5 neighbours.
+fn local_shapes(points: &[[f32; 3]], radius_m: f64) -> Result<Vec<Option<LocalShape>>> {
     let index = PointIndex::new(points)?;
     let search = NeighborSearch::Radius { radius_m };
     Ok(index
