@@ -57,6 +57,16 @@ pub struct IndoorConfig {
     pub grazing_cos_min: f64,
     /// See `grazing_cos_min`.
     pub grazing_cos_max: f64,
+    /// Share of the depth noise variance that is spatially correlated (as the block matching
+    /// of a structured-light sensor makes it), drawn per scene from
+    /// `[0, correlated_noise_max]` (0.8); the rest is independent per pixel.
+    pub correlated_noise_max: f64,
+    /// Correlation length of that noise in pixels, drawn per scene from
+    /// `[correlation_min_px, correlation_max_px]` (8, 40): a bilinear field over a grid of
+    /// this cell size.
+    pub correlation_min_px: f64,
+    /// See `correlation_min_px`.
+    pub correlation_max_px: f64,
     /// Static depth distortion of the sensor (as a Kinect's): depth times
     /// `1 + sum of 3 image-space cosines`, total amplitude drawn per scene from
     /// `[0, distortion_max]` (0.012, relative).
@@ -123,6 +133,9 @@ impl Default for IndoorConfig {
             dropout_max: 0.12,
             grazing_cos_min: 0.05,
             grazing_cos_max: 0.25,
+            correlated_noise_max: 0.8,
+            correlation_min_px: 8.0,
+            correlation_max_px: 40.0,
             distortion_max: 0.012,
             quantized_share: 0.5,
             disparity_step_px: 0.125,
@@ -236,6 +249,7 @@ impl IndoorConfig {
             ("drift_m_max", self.drift_m_max, 0.1),
             ("smoothing_max", self.smoothing_max, 1.0),
             ("distortion_max", self.distortion_max, 0.1),
+            ("correlated_noise_max", self.correlated_noise_max, 1.0),
             ("quantized_share", self.quantized_share, 1.0),
             ("disparity_step_px", self.disparity_step_px, 10.0),
             ("baseline_m", self.baseline_m, 1.0),
@@ -246,6 +260,13 @@ impl IndoorConfig {
             if !(0.0..=limit).contains(&value) {
                 return bad(name, value.to_string(), "out of range");
             }
+        }
+        if !(self.correlation_min_px >= 1.0 && self.correlation_max_px >= self.correlation_min_px) {
+            return bad(
+                "correlation_min_px/correlation_max_px",
+                format!("{}/{}", self.correlation_min_px, self.correlation_max_px),
+                "need 1 <= min <= max",
+            );
         }
         if not_positive(self.smoothing_radius_m) {
             return bad(
@@ -263,6 +284,10 @@ impl IndoorConfig {
 pub struct SensorDraw {
     /// Factor on the depth noise model.
     pub noise_scale: f64,
+    /// Share of the noise variance that is spatially correlated.
+    pub correlated_noise: f64,
+    /// Cell size of the correlated noise field (pixels).
+    pub correlation_px: f64,
     /// Share of pixels dropped.
     pub dropout: f64,
     /// Grazing cut-off `|cos|`.
@@ -312,6 +337,12 @@ impl SensorDraw {
             } else {
                 0.0
             },
+            correlated_noise: uniform(&mut rng, 0.0, config.correlated_noise_max),
+            correlation_px: uniform(
+                &mut rng,
+                config.correlation_min_px,
+                config.correlation_max_px,
+            ),
         }
     }
 }
@@ -378,6 +409,38 @@ fn fragment_trajectory(
         .collect()
 }
 
+/// Standard normal values on a grid of `cell` pixels, interpolated bilinearly (the variance
+/// drops to 1/4 mid-cell, so the field's std lies in [0.5, 1]).
+struct NoiseField {
+    cell: f64,
+    columns: usize,
+    values: Vec<f64>,
+}
+
+impl NoiseField {
+    fn new(width: usize, height: usize, cell: f64, rng: &mut StdRng) -> Self {
+        let normal01 =
+            Normal::new(0.0, 1.0).unwrap_or_else(|_| unreachable!("unit normal is valid"));
+        let columns = (width as f64 / cell) as usize + 2;
+        let rows = (height as f64 / cell) as usize + 2;
+        let values = (0..columns * rows).map(|_| normal01.sample(rng)).collect();
+        Self {
+            cell,
+            columns,
+            values,
+        }
+    }
+
+    fn at(&self, u: f64, v: f64) -> f64 {
+        let (x, y) = (u / self.cell, v / self.cell);
+        let (i, j) = (x as usize, y as usize);
+        let (fx, fy) = (x - i as f64, y - j as f64);
+        let g = |a: usize, b: usize| self.values[b * self.columns + a];
+        (1.0 - fy) * ((1.0 - fx) * g(i, j) + fx * g(i + 1, j))
+            + fy * ((1.0 - fx) * g(i, j + 1) + fx * g(i + 1, j + 1))
+    }
+}
+
 /// Ray-casts one depth frame; points in the camera frame.
 fn render_frame(
     config: &IndoorConfig,
@@ -401,6 +464,16 @@ fn render_frame(
         config.max_depth_m * (1.0 + half_diagonal * half_diagonal).sqrt(),
     );
     let normal01 = Normal::new(0.0, 1.0).unwrap_or_else(|_| unreachable!("unit normal is valid"));
+    let field = NoiseField::new(
+        config.image_width,
+        config.image_height,
+        sensor.correlation_px,
+        rng,
+    );
+    let (iid, correlated) = (
+        (1.0 - sensor.correlated_noise).sqrt(),
+        sensor.correlated_noise.sqrt(),
+    );
     let mut points = Vec::new();
     for v in (dv..config.image_height).step_by(stride) {
         for u in (du..config.image_width).step_by(stride) {
@@ -437,7 +510,8 @@ fn render_frame(
             }
             let sigma = sensor.noise_scale
                 * (config.noise_base_m + config.noise_quadratic * (z - 0.4).powi(2));
-            let z_noisy = z + sigma * normal01.sample(rng);
+            let unit = iid * normal01.sample(rng) + correlated * field.at(u as f64, v as f64);
+            let z_noisy = z + sigma * unit;
             let p = ray_cam * z_noisy;
             points.push([p.x, p.y, p.z]);
         }
@@ -633,6 +707,8 @@ mod tests {
         );
         let sensor = SensorDraw {
             noise_scale: 0.0,
+            correlated_noise: 0.0,
+            correlation_px: 8.0,
             dropout: 0.0,
             grazing_cos_min: 0.1,
             drift_rad: 0.0,
@@ -747,6 +823,10 @@ mod tests {
                 d.drift_rad <= config.drift_deg_max.to_radians() && d.drift_m <= config.drift_m_max
             );
             assert!((0.0..=config.smoothing_max).contains(&d.smoothing));
+            assert!((0.0..=config.correlated_noise_max).contains(&d.correlated_noise));
+            assert!(
+                (config.correlation_min_px..=config.correlation_max_px).contains(&d.correlation_px)
+            );
         }
         assert_eq!(draws[7], SensorDraw::generate(&config, 3, 7));
         let (lo, hi) = draws.iter().fold((f64::INFINITY, 0.0f64), |(lo, hi), d| {
@@ -756,9 +836,28 @@ mod tests {
     }
 
     #[test]
+    fn the_correlated_noise_field_is_smooth_and_unit_at_its_nodes() {
+        let field = NoiseField::new(640, 480, 20.0, &mut sub_rng(4, &[]));
+        // At grid nodes the field is the drawn value; the node values are standard normal.
+        let nodes: Vec<f64> = (0..30).map(|k| field.at(20.0 * k as f64, 40.0)).collect();
+        assert_eq!(nodes[3], field.values[2 * field.columns + 3]);
+        let all = &field.values;
+        let var = all.iter().map(|x| x * x).sum::<f64>() / all.len() as f64;
+        assert!((var - 1.0).abs() < 0.15, "{var}");
+        // Neighbouring pixels differ by far less than the field's spread.
+        let steps: f64 = (0..600)
+            .map(|u| (field.at(u as f64 + 1.0, 100.0) - field.at(u as f64, 100.0)).abs())
+            .sum::<f64>()
+            / 600.0;
+        assert!(steps < 0.15, "{steps}");
+    }
+
+    #[test]
     fn fusion_drift_starts_exact_and_walks_away() {
         let sensor = SensorDraw {
             noise_scale: 1.0,
+            correlated_noise: 0.0,
+            correlation_px: 8.0,
             dropout: 0.0,
             grazing_cos_min: 0.1,
             drift_rad: 0.001,
