@@ -69,7 +69,7 @@ pub struct IndoorConfig {
     pub correlation_max_px: f64,
     /// Static depth distortion of the sensor (as a Kinect's): depth times
     /// `1 + sum of 3 image-space cosines`, total amplitude drawn per scene from
-    /// `[0, distortion_max]` (0.012, relative).
+    /// `[0, distortion_max]` (0.025, relative).
     pub distortion_max: f64,
     /// Share of scenes whose depth is quantised in disparity (0.5), with a step of
     /// `disparity_step_px` for a stereo baseline of `baseline_m` (Kinect: 1/8 px, 0.075 m).
@@ -86,7 +86,7 @@ pub struct IndoorConfig {
     pub drift_m_max: f64,
     /// Fusion smoothing: after voxelisation each point moves this share of the way onto the
     /// plane of its neighbours within `smoothing_radius_m`; the share is drawn per scene from
-    /// `[0, smoothing_max]` (0.5).
+    /// `[0, smoothing_max]` (0.9).
     pub smoothing_max: f64,
     /// See `smoothing_max` (0.05 m).
     pub smoothing_radius_m: f64,
@@ -136,13 +136,13 @@ impl Default for IndoorConfig {
             correlated_noise_max: 0.8,
             correlation_min_px: 8.0,
             correlation_max_px: 40.0,
-            distortion_max: 0.012,
+            distortion_max: 0.025,
             quantized_share: 0.5,
             disparity_step_px: 0.125,
             baseline_m: 0.075,
             drift_deg_max: 0.1,
             drift_m_max: 0.003,
-            smoothing_max: 0.5,
+            smoothing_max: 0.9,
             smoothing_radius_m: 0.05,
             frames_per_fragment: 50,
             num_fragments: 10,
@@ -320,8 +320,8 @@ impl SensorDraw {
             distortion: {
                 let total = uniform(&mut rng, 0.0, config.distortion_max);
                 [0.5, 0.3, 0.2].map(|share| {
-                    // Wavelengths of 150-600 px: a slow warp across the image.
-                    let wavelength = uniform(&mut rng, 150.0, 600.0);
+                    // Wavelengths of 80-400 px: a warp across the image.
+                    let wavelength = uniform(&mut rng, 80.0, 400.0);
                     let angle = uniform(&mut rng, 0.0, TAU);
                     let k = TAU / wavelength;
                     [
