@@ -153,7 +153,7 @@ impl Default for IndoorConfig {
             room_max_m: 6.5,
             rectangular_share: 0.3,
             alcove_share: 0.3,
-            clutter_density: 1.5,
+            clutter_density: 2.2,
             max_primitives: 3000,
         }
     }
