@@ -335,10 +335,10 @@ impl Room {
             wall_fittings(&mut prims, rng, frame, *length, height, &openings, config);
         }
         let path_centre = Point3::new(centre.x, centre.y, 0.0);
-        // The camera walks ahead of its view on this circle, 1.4 m or more from the nearest
+        // The camera walks ahead of its view on this circle, 1.8 m or more from the nearest
         // wall where the room allows, so it sees 1-3 m far.
         let path_radius = uniform(rng, 0.4, 1.0)
-            .min(wall_distance(&poly, &centre) - 1.4)
+            .min(wall_distance(&poly, &centre) - 1.8)
             .max(0.2);
         let keep_out = path_radius + 0.3;
         let free = |q: &Point3<f64>, margin: f64| {
