@@ -59,6 +59,9 @@ fn main() {
     let shared =
         Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/3dmatch_test_samples");
     let mut real = [(0usize, 0usize); 2];
+    // (overlap, success) of every registered pair, for the success-by-overlap table.
+    let mut real_by_overlap = Vec::new();
+    let mut synthetic_by_overlap = Vec::new();
     match read_pairs_csv(&shared.join("pairs.csv")) {
         Ok(pairs) => {
             for p in pairs {
@@ -86,6 +89,7 @@ fn main() {
                 );
                 real[bin].1 += 1;
                 real[bin].0 += usize::from(ok);
+                real_by_overlap.push((p.overlap.unwrap_or(0.0), ok));
             }
         }
         Err(e) => println!("real pairs not available: {e}"),
@@ -140,6 +144,7 @@ fn main() {
             synthetic[bin].1 += 1;
             synthetic[bin].0 += usize::from(ok);
             overlaps[bin].push(pair.overlap);
+            synthetic_by_overlap.push((pair.overlap, ok));
         }
     }
     let rate = |(ok, n): (usize, usize)| {
@@ -178,6 +183,7 @@ fn main() {
         rayon::current_num_threads(),
         indoor::INDOOR_GENERATOR_VERSION
     );
+    print_by_overlap(&real_by_overlap, &synthetic_by_overlap);
     print_stats_table(&real_stats, &synthetic_stats);
     println!(
         "\noverlap histogram of all generated pairs (share of src points within {} m, {scene_index} scenes):",
@@ -282,4 +288,35 @@ fn print_stats_table(real: &[FragmentStats], synthetic: &[FragmentStats]) {
     row("FPFH mean: L1 to the real mean", &|s| {
         l1(&s.fpfh_mean, &real_mean)
     });
+}
+
+/// FPFH success per measured-overlap band: the bins mix easy and hard pairs in different shares.
+fn print_by_overlap(real: &[(f64, bool)], synthetic: &[(f64, bool)]) {
+    println!(
+        "\nFPFH success by overlap (real: the benchmark list's; synthetic: share of src points within 3.75 cm)"
+    );
+    println!("| overlap | real ok/pairs | synthetic ok/pairs | synthetic success % |");
+    println!("| --- | --- | --- | --- |");
+    let bands = [0.1, 0.15, 0.2, 0.3, 0.5, 1.01];
+    for w in bands.windows(2) {
+        let count = |pairs: &[(f64, bool)]| {
+            let inside: Vec<bool> = pairs
+                .iter()
+                .filter(|(o, _)| (w[0]..w[1]).contains(o))
+                .map(|(_, ok)| *ok)
+                .collect();
+            (inside.iter().filter(|&&ok| ok).count(), inside.len())
+        };
+        let (r, s) = (count(real), count(synthetic));
+        println!(
+            "| [{:.2}, {:.2}) | {}/{} | {}/{} | {:.1} |",
+            w[0],
+            w[1].min(1.0),
+            r.0,
+            r.1,
+            s.0,
+            s.1,
+            100.0 * s.0 as f64 / s.1.max(1) as f64
+        );
+    }
 }

@@ -730,12 +730,13 @@ fn wall_piece(
     match rng.random_range(0..8usize) {
         // Kitchen run: base units with plinth, worktop and clutter, wall units above.
         0..=2 => {
-            let units = rng.random_range(1..5usize);
+            let units = rng.random_range(2..7usize);
             let mut x = 0.0;
             let top = uniform(rng, 0.85, 0.95);
             let depth = uniform(rng, 0.5, 0.65);
+            // Units of a run share one width, as fitted kitchens do (repeated fronts).
+            let w = uniform(rng, 0.4, 0.8);
             for _ in 0..units {
-                let w = uniform(rng, 0.4, 0.8);
                 if x + w > room_left {
                     break;
                 }
