@@ -8,9 +8,9 @@ use rand::rngs::StdRng;
 use rand_distr::{Distribution, Normal};
 use rayon::prelude::*;
 use se3et_cloud::voxel::{VoxelMode, voxel_subsample_points};
-use se3et_registration::normals::{NeighborSearch, PointIndex};
 use serde::{Deserialize, Serialize};
 
+use super::realism::local_planes;
 pub use super::room::Room;
 use super::{
     OVERLAP_RADIUS_3DMATCH_M, SyntheticScene, THREEDLOMATCH_MIN_OVERLAP, measure_pairs, sub_rng,
@@ -555,30 +555,16 @@ pub fn smooth_onto_local_planes(
     if share == 0.0 || points.is_empty() {
         return Ok(points.to_vec());
     }
-    let index = PointIndex::new(points)?;
-    let search = NeighborSearch::Radius { radius_m };
-    Ok(index
-        .points()
-        .par_iter()
-        .map_init(Vec::new, |neighbors, p| {
-            index.search(p, &search, neighbors);
-            let q = Vector3::from(*p);
-            if neighbors.len() < 5 {
-                return [q.x as f32, q.y as f32, q.z as f32];
-            }
-            let at = |j: u32| Vector3::from(index.points()[j as usize]);
-            let mean = neighbors.iter().map(|&(j, _)| at(j)).sum::<Vector3<f64>>()
-                / neighbors.len() as f64;
-            let cov = neighbors
-                .iter()
-                .map(|&(j, _)| (at(j) - mean) * (at(j) - mean).transpose())
-                .sum::<Matrix3<f64>>();
-            let eigen = cov.symmetric_eigen();
-            let normal = eigen
-                .eigenvectors
-                .column(eigen.eigenvalues.imin())
-                .into_owned();
-            let moved = q - share * (q - mean).dot(&normal) * normal;
+    let planes = local_planes(points, radius_m)?;
+    Ok(points
+        .iter()
+        .zip(&planes)
+        .map(|(p, plane)| {
+            let Some(plane) = plane else {
+                return *p;
+            };
+            let q = Vector3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]));
+            let moved = q - share * (q - plane.mean).dot(&plane.normal) * plane.normal;
             [moved.x as f32, moved.y as f32, moved.z as f32]
         })
         .collect())

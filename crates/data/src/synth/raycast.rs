@@ -457,11 +457,7 @@ mod tests {
                 rng.random_range(-8.0..8.0),
                 rng.random_range(-1.0..3.0),
             );
-            let size = Vector3::new(
-                rng.random_range(0.1..2.0),
-                rng.random_range(0.1..2.0),
-                rng.random_range(0.1..2.0),
-            );
+            let size = uniform_vector(&mut rng, 0.1, 2.0);
             prims.push(match rng.random_range(0..5) {
                 0 => Primitive::Box {
                     center: c,
@@ -556,13 +552,18 @@ mod tests {
         }
     }
 
+    fn uniform_vector(rng: &mut rand::rngs::StdRng, lo: f64, hi: f64) -> Vector3<f64> {
+        use rand::RngExt;
+        Vector3::new(
+            rng.random_range(lo..hi),
+            rng.random_range(lo..hi),
+            rng.random_range(lo..hi),
+        )
+    }
+
     fn random_rotation(rng: &mut rand::rngs::StdRng) -> Rotation3<f64> {
         use rand::RngExt;
-        let axis = Vector3::new(
-            rng.random_range(-1.0..1.0),
-            rng.random_range(-1.0..1.0),
-            rng.random_range(-1.0..1.0),
-        );
+        let axis = uniform_vector(rng, -1.0, 1.0);
         Rotation3::from_scaled_axis(axis.normalize() * rng.random_range(0.0..3.1))
     }
 
@@ -573,16 +574,8 @@ mod tests {
         let step = 1e-3;
         let mut hits = 0;
         for case in 0..300 {
-            let center = Point3::new(
-                rng.random_range(-1.0..1.0),
-                rng.random_range(-1.0..1.0),
-                rng.random_range(-1.0..1.0),
-            );
-            let size = Vector3::new(
-                rng.random_range(0.05..0.8),
-                rng.random_range(0.05..0.8),
-                rng.random_range(0.05..0.8),
-            );
+            let center = Point3::from(uniform_vector(&mut rng, -1.0, 1.0));
+            let size = uniform_vector(&mut rng, 0.05, 0.8);
             let prim = match case % 3 {
                 0 => Primitive::OrientedBox {
                     center,

@@ -125,20 +125,20 @@ pub fn fragment_stats(points: &[[f32; 3]], config: &FragmentStatsConfig) -> Resu
     // Fewer planes than asked (every point taken): the share stays where it is.
     plane_shares.resize(config.num_planes, cumulative as f64 / n);
 
-    let local = local_shapes(&points, config.variation_radius_m)?;
+    let local = local_planes(&points, config.variation_radius_m)?;
     let mut variation_histogram = vec![0.0; VARIATION_BIN_EDGES.len()];
-    let valid: Vec<&LocalShape> = local.iter().flatten().collect();
-    for (v, _) in &valid {
+    let valid: Vec<&LocalPlane> = local.iter().flatten().collect();
+    for plane in &valid {
         let bin = VARIATION_BIN_EDGES
             .iter()
-            .position(|edge| v <= edge)
+            .position(|&edge| plane.variation <= edge)
             .unwrap_or(VARIATION_BIN_EDGES.len() - 1);
         variation_histogram[bin] += 1.0;
     }
     let num_valid = valid.len().max(1) as f64;
     variation_histogram.iter_mut().for_each(|h| *h /= num_valid);
-    let mean_variation = valid.iter().map(|(v, _)| v).sum::<f64>() / num_valid;
-    let normals: Vec<Vector3<f64>> = valid.iter().map(|(_, normal)| *normal).collect();
+    let mean_variation = valid.iter().map(|plane| plane.variation).sum::<f64>() / num_valid;
+    let normals: Vec<Vector3<f64>> = valid.iter().map(|plane| plane.normal).collect();
     let frame_aligned_share = planes.first().map_or(0.0, |(normal, _)| {
         frame_aligned_share(normal, &normals, config.frame_tolerance_deg.to_radians())
     });
@@ -207,11 +207,20 @@ fn largest_planes(
     planes
 }
 
-/// Surface variation and PCA normal of one neighbourhood.
-type LocalShape = (f64, Vector3<f64>);
+/// The least-squares plane of a point's neighbourhood.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct LocalPlane {
+    /// Mean of the neighbourhood.
+    pub mean: Vector3<f64>,
+    /// Unit normal (smallest-eigenvalue eigenvector of the covariance).
+    pub normal: Vector3<f64>,
+    /// Surface variation `λ0 / (λ0 + λ1 + λ2)`.
+    pub variation: f64,
+}
 
-/// [`LocalShape`] of every point over a radius; `None` below 5 neighbours.
-fn local_shapes(points: &[[f32; 3]], radius_m: f64) -> Result<Vec<Option<LocalShape>>> {
+/// [`LocalPlane`] of every point over `radius_m`; `None` below 5 neighbours or for a
+/// neighbourhood of one repeated point.
+pub(crate) fn local_planes(points: &[[f32; 3]], radius_m: f64) -> Result<Vec<Option<LocalPlane>>> {
     let index = PointIndex::new(points)?;
     let search = NeighborSearch::Radius { radius_m };
     Ok(index
@@ -222,17 +231,12 @@ fn local_shapes(points: &[[f32; 3]], radius_m: f64) -> Result<Vec<Option<LocalSh
             if neighbors.len() < 5 {
                 return None;
             }
-            let mean = neighbors
-                .iter()
-                .map(|&(j, _)| Vector3::from(index.points()[j as usize]))
-                .sum::<Vector3<f64>>()
+            let at = |j: u32| Vector3::from(index.points()[j as usize]);
+            let mean = neighbors.iter().map(|&(j, _)| at(j)).sum::<Vector3<f64>>()
                 / neighbors.len() as f64;
             let cov = neighbors
                 .iter()
-                .map(|&(j, _)| {
-                    let d = Vector3::from(index.points()[j as usize]) - mean;
-                    d * d.transpose()
-                })
+                .map(|&(j, _)| (at(j) - mean) * (at(j) - mean).transpose())
                 .sum::<Matrix3<f64>>();
             let eigen = cov.symmetric_eigen();
             let total = eigen.eigenvalues.sum();
@@ -240,8 +244,11 @@ fn local_shapes(points: &[[f32; 3]], radius_m: f64) -> Result<Vec<Option<LocalSh
                 return None;
             }
             let smallest = eigen.eigenvalues.imin();
-            let normal = eigen.eigenvectors.column(smallest).normalize();
-            Some((eigen.eigenvalues[smallest] / total, normal))
+            Some(LocalPlane {
+                mean,
+                normal: eigen.eigenvectors.column(smallest).normalize(),
+                variation: eigen.eigenvalues[smallest] / total,
+            })
         })
         .collect())
 }
