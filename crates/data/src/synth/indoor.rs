@@ -1,4 +1,9 @@
 //! Procedural rooms scanned by a Kinect-like depth camera, fused into 3DMatch-like fragments.
+//!
+//! Each scene draws its own sensor ([`SensorDraw`]: noise level and correlation, dropout, grazing
+//! cut-off, static depth warp, disparity quantisation) and fusion errors (pose drift across the
+//! frames, surface smoothing), so the training data covers more than one camera. The rooms come
+//! from `room.rs`; `examples/realism.rs` measures fragments against real 3DMatch ones.
 
 use std::f64::consts::{PI, TAU};
 
