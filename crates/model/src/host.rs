@@ -10,6 +10,8 @@
 //! as composed burn ops, which is the differentiable definition; tests check that both paths
 //! agree.
 
+use std::cell::Cell;
+
 use burn::backend::Flex;
 use burn::backend::flex::FlexTensor;
 use burn::nn::Linear;
@@ -17,11 +19,42 @@ use burn::tensor::{DType, Device, Tensor, TensorData};
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
 
+thread_local! {
+    /// Set while [`composed`] runs: every op takes its composed twin on this thread.
+    static COMPOSED: Cell<bool> = const { Cell::new(false) };
+}
+
+/// Runs `f` with the fused kernels off on this thread, inference and training alike: every op
+/// takes its composed twin (for tests and benchmarks that compare the two paths in one process).
+pub fn composed<R>(f: impl FnOnce() -> R) -> R {
+    struct Restore(bool);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            COMPOSED.set(self.0);
+        }
+    }
+    let _restore = Restore(COMPOSED.replace(true));
+    f()
+}
+
 /// Whether `tensor` takes the fused-kernel path: an `f32` tensor on the Flex device without
-/// autodiff.
+/// autodiff (outside [`composed`]).
 pub fn enabled<const D: usize>(tensor: &Tensor<D>) -> bool {
     let device = tensor.device();
-    tensor.dtype() == DType::F32 && !device.is_autodiff() && device == Device::flex()
+    tensor.dtype() == DType::F32
+        && !device.is_autodiff()
+        && device == Device::flex()
+        && !COMPOSED.get()
+}
+
+/// Whether `tensor` takes the fused training path ([`crate::backward`]): an `f32` tensor on the
+/// Flex device with autodiff (outside [`composed`]).
+pub fn trainable<const D: usize>(tensor: &Tensor<D>) -> bool {
+    let device = tensor.device();
+    tensor.dtype() == DType::F32
+        && device.is_autodiff()
+        && device.inner() == Device::flex()
+        && !COMPOSED.get()
 }
 
 /// Runs `kernel` on the row-major values of `tensor` in place and returns the tensor (no copy
@@ -91,15 +124,32 @@ pub(crate) fn gemm(
     accumulate: bool,
     parallel: bool,
 ) {
-    matmul(
+    matmul_views(
         MatMut::from_row_major_slice_mut(out, m, n),
+        MatRef::from_row_major_slice(a, m, k),
+        MatRef::from_row_major_slice(b, k, n),
+        accumulate,
+        parallel,
+    );
+}
+
+/// [`gemm`] on faer views (for transposed operands: `view.transpose()`).
+pub(crate) fn matmul_views(
+    out: MatMut<'_, f32>,
+    a: MatRef<'_, f32>,
+    b: MatRef<'_, f32>,
+    accumulate: bool,
+    parallel: bool,
+) {
+    matmul(
+        out,
         if accumulate {
             Accum::Add
         } else {
             Accum::Replace
         },
-        MatRef::from_row_major_slice(a, m, k),
-        MatRef::from_row_major_slice(b, k, n),
+        a,
+        b,
         1.0f32,
         if parallel { Par::rayon(0) } else { Par::Seq },
     );
@@ -110,12 +160,15 @@ pub(crate) fn gemm(
 const LINEAR_TILE_FLOATS: usize = 1 << 16;
 
 /// `layer(x)` over the last axis: on the fused path one GEMM per tile of rows onto the
-/// bias-initialised output (see [`LINEAR_TILE_FLOATS`]), else burn's `Linear::forward`.
+/// bias-initialised output (see [`LINEAR_TILE_FLOATS`]), on the fused training path the same
+/// with a hand-written backward ([`crate::backward`]), else burn's `Linear::forward`.
 ///
 /// # Shapes
 /// `x`: `[..., in]` -> `[..., out]`.
 pub fn linear<const D: usize>(layer: &Linear, x: Tensor<D>) -> Tensor<D> {
-    use rayon::prelude::*;
+    if trainable(&x) {
+        return crate::backward::linear(layer, x);
+    }
     if !enabled(&x) {
         return layer.forward(x);
     }
@@ -125,30 +178,48 @@ pub fn linear<const D: usize>(layer: &Linear, x: Tensor<D>) -> Tensor<D> {
     let rows = dims[..D - 1].iter().product::<usize>();
     let input = HostView::new(&x);
     drop(x);
-    let (input, weight) = (input.values(), HostView::new(&layer.weight.val()));
+    let weight = HostView::new(&layer.weight.val());
     let bias = layer.bias.as_ref().map(|bias| HostView::new(&bias.val()));
+    let out = linear_rows(
+        input.values(),
+        weight.values(),
+        bias.as_ref().map(HostView::values),
+        [rows, cin, cout],
+    );
+    dims[D - 1] = cout;
+    from_host(out, dims, &device)
+}
+
+/// `x · W + b` for row-major `x: (rows, in)`, `W: (in, out)`, `b: (out)`: one GEMM per tile of
+/// rows onto its bias-initialised output, in parallel over tiles.
+pub(crate) fn linear_rows(
+    input: &[f32],
+    weight: &[f32],
+    bias: Option<&[f32]>,
+    [rows, cin, cout]: [usize; 3],
+) -> Vec<f32> {
+    use rayon::prelude::*;
     let tile_rows = (LINEAR_TILE_FLOATS / cout).max(1);
     let mut out = zeroed(rows * cout);
     out.par_chunks_mut(tile_rows * cout)
         .enumerate()
         .for_each(|(tile, out)| {
             let count = out.len() / cout;
-            if let Some(bias) = &bias {
+            if let Some(bias) = bias {
                 out.chunks_exact_mut(cout)
-                    .for_each(|row| row.copy_from_slice(bias.values()));
+                    .for_each(|row| row.copy_from_slice(bias));
             }
             let start = tile * tile_rows * cin;
             gemm(
                 out,
                 &input[start..start + count * cin],
-                weight.values(),
+                weight,
                 [count, cin, cout],
                 true,
                 false,
             );
         });
-    dims[D - 1] = cout;
-    from_host(out, dims, &device)
+    out
 }
 
 /// `e^x` in `f32` from arithmetic only, so that loops over it vectorise (libm's `expf` is one

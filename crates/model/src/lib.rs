@@ -14,6 +14,7 @@
 //! (never on by default). [`select_device`] picks one by name.
 
 pub mod backbone;
+mod backward;
 pub mod config;
 pub mod error;
 pub mod host;

@@ -60,6 +60,32 @@ impl ModuleMapper for DeterministicParams {
     }
 }
 
+/// A tiny cloud for gradient tests: `n` points in a ball of radius 0.06, each with all points
+/// as neighbours (itself first) and one sentinel column.
+pub fn tiny_cloud(n: usize) -> (Vec<[f32; 3]>, NeighborIndices) {
+    let points = (0..n)
+        .map(|i| {
+            let t = i as f32 * 2.399;
+            let r = 0.02 + 0.035 * (i as f32 / n as f32);
+            [r * t.cos(), r * t.sin(), 0.04 * (i as f32 * 0.7).sin()]
+        })
+        .collect();
+    let indices = (0..n)
+        .flat_map(|i| {
+            std::iter::once(i)
+                .chain((0..n).filter(move |&j| j != i))
+                .chain([n])
+        })
+        .collect();
+    let table = NeighborIndices {
+        num_rows: n,
+        num_cols: n + 1,
+        indices,
+        sentinel: n,
+    };
+    (points, table)
+}
+
 /// The `num` points of a demo cloud (`data/demo/<name>`, shipped with the repo) nearest its
 /// centroid, in file order: a compact real crop.
 ///

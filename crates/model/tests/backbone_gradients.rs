@@ -13,36 +13,7 @@ use se3et_model::backbone::{
     BackboneConfig, BackboneInput, ConvGeometry, GroupNormEpn, KpConvInterSo3, NeighborIndices,
     ResnetBottleneckBlockEpn, WeightParametrization,
 };
-use se3et_model::test_util::tensor_values;
-
-/// A tiny cloud: `n` points in a ball of radius 0.06 with all-pairs neighbour tables (plus one
-/// sentinel column), radius 0.0625.
-fn tiny_cloud(n: usize) -> (Vec<[f32; 3]>, NeighborIndices) {
-    let points: Vec<[f32; 3]> = (0..n)
-        .map(|i| {
-            let t = i as f32 * 2.399;
-            let r = 0.02 + 0.035 * (i as f32 / n as f32);
-            [r * t.cos(), r * t.sin(), 0.04 * ((i as f32 * 0.7).sin())]
-        })
-        .collect();
-    let cols = n + 1;
-    let indices = (0..n)
-        .flat_map(|i| {
-            std::iter::once(i)
-                .chain((0..n).filter(move |&j| j != i))
-                .chain([n])
-        })
-        .collect();
-    (
-        points.clone(),
-        NeighborIndices {
-            num_rows: n,
-            num_cols: cols,
-            indices,
-            sentinel: n,
-        },
-    )
-}
+use se3et_model::test_util::{tensor_values, tiny_cloud};
 
 /// The autodiff Flex device with f64 default floats (configured once for this test binary).
 fn f64_device() -> Device {

@@ -49,6 +49,10 @@ fn group_norm_rows(
     leaky: bool,
 ) -> Tensor<2> {
     let [m, c] = x.dims();
+    if crate::host::trainable(&x) {
+        let slope = leaky.then_some(LEAKY_RELU_SLOPE as f32);
+        return super::backward::group_norm(x, params, num_groups, slope);
+    }
     if crate::host::enabled(&x) {
         use crate::host::HostView;
         let (weight, bias) = (
@@ -282,9 +286,16 @@ impl ResnetBottleneckBlockEpn {
 /// `x`: `(S, A, C)` -> `(P, A, C)`.
 pub fn max_pool(x: Tensor<3>, geometry: &ConvGeometry) -> Tensor<3> {
     let [s, a, c] = x.dims();
+    if crate::host::trainable(&x) {
+        return super::backward::max_pool(x.reshape([s, a * c]), geometry).reshape([
+            geometry.num_queries,
+            a,
+            c,
+        ]);
+    }
     if crate::host::enabled(&x) {
         let device = x.device();
-        let pooled =
+        let (pooled, _) =
             super::host::max_pool(crate::host::HostView::new(&x).values(), a * c, geometry);
         return crate::host::from_host(pooled, [geometry.num_queries, a, c], &device);
     }

@@ -162,7 +162,7 @@ impl KpConvInterSo3 {
             [geometry.num_support, NUM_ANCHORS, self.in_dim()],
             "conv input shape"
         );
-        if crate::host::enabled(&x) {
+        if crate::host::enabled(&x) || crate::host::trainable(&x) {
             return self.forward_fused(x, geometry);
         }
         let device = x.device();
@@ -200,34 +200,80 @@ impl KpConvInterSo3 {
     /// channels, the gathered features times the expanded weight ([`host::convolve_expanded`]);
     /// otherwise the weight-row sums `G` of the gathered features ([`host::orbit_sums`]), then
     /// the GEMM `(P · 6, rows · Cin) × (rows · Cin, Cout)` against the parameter itself; the depth is
-    /// 27 · Cin (36 · Cin for `Reference`) instead of 90 · Cin. A weight that fits in cache is
-    /// applied per tile of queries while their `G` is still in cache
-    /// ([`host::convolve_tiled`]); a larger one per chunk of queries, by one parallel GEMM
-    /// ([`host::convolve_chunked`]).
+    /// 27 · Cin (36 · Cin for `Reference`) instead of 90 · Cin. On the training path
+    /// ([`crate::host::trainable`]) the same kernels run as one autodiff node with a
+    /// hand-written backward ([`super::backward::conv`]).
     ///
     /// # Shapes
     /// As [`Self::forward`].
     fn forward_fused(&self, x: Tensor<3>, geometry: &ConvGeometry) -> Tensor<3> {
-        let device = x.device();
-        let (cin, cout, rows) = (self.in_dim(), self.out_dim(), self.weight_rows.num_rows);
-        let depth = rows * cin;
-        let weight = crate::host::HostView::new(&self.weights.val());
-        let weight = weight.values();
-        let x = crate::host::HostView::new(&x);
-        let x = x.values();
-        let queries = geometry.num_queries;
-        let out = if cin <= EXPANDED_MAX_IN_DIM {
-            let expanded = crate::host::HostView::new(&self.expanded_weight());
-            let per_tile = (TILE_FLOATS / (NUM_KERNEL_POINTS * NUM_ANCHORS * cin)).max(1);
-            host::convolve_expanded(x, cin, expanded.values(), geometry, per_tile)
-        } else if depth * cout <= TILED_WEIGHT_FLOATS {
-            let per_tile = (TILE_FLOATS / (NUM_ANCHORS * depth)).max(1);
-            host::convolve_tiled(x, cin, weight, geometry, &self.weight_rows, per_tile)
+        let cin = self.in_dim();
+        let (contraction, weight) = if cin <= EXPANDED_MAX_IN_DIM {
+            (Contraction::Expanded, self.expanded_weight())
         } else {
-            let per_chunk = (CHUNK_FLOATS / (NUM_ANCHORS * depth)).clamp(1, queries.max(1));
-            host::convolve_chunked(x, cin, weight, geometry, &self.weight_rows, per_chunk)
+            let [r0, r1, _, cout] = self.weights.dims();
+            (
+                Contraction::Sums(self.weight_rows.clone()),
+                self.weights.val().reshape([r0 * r1 * cin, cout]),
+            )
         };
-        crate::host::from_host(out, [queries, NUM_ANCHORS, cout], &device)
+        if crate::host::trainable(&x) {
+            return super::backward::conv(x, weight, contraction, geometry);
+        }
+        let device = x.device();
+        let (x, weight) = (
+            crate::host::HostView::new(&x),
+            crate::host::HostView::new(&weight),
+        );
+        let out = convolve(x.values(), cin, weight.values(), &contraction, geometry);
+        let shape = [geometry.num_queries, NUM_ANCHORS, self.out_dim()];
+        crate::host::from_host(out, shape, &device)
+    }
+}
+
+/// How the fused convolution contracts the gathered features with its weight.
+#[derive(Debug, Clone)]
+pub(super) enum Contraction {
+    /// The gathered features `F` (`(15 · 6 · Cin)` per query) times the expanded weight `W_g`
+    /// (`(15 · 6 · Cin, 6 · Cout)`).
+    Expanded,
+    /// The weight-row sums `G` (`(6, rows · Cin)` per query) times the parameter
+    /// (`(rows · Cin, Cout)`).
+    Sums(WeightRows),
+}
+
+/// The fused convolution on host buffers: [`host::convolve_expanded`], or for the row sums a
+/// weight that fits in cache applied per tile of queries while their `G` is still in cache
+/// ([`host::convolve_tiled`]), a larger one per chunk of queries by one parallel GEMM
+/// ([`host::convolve_chunked`]).
+///
+/// # Shapes
+/// - `x`: `(S, 6, Cin)` row-major;
+/// - `weight`: `W_g` or the parameter, as `contraction` says, row-major;
+/// - returns `(P, 6, Cout)` row-major.
+pub(super) fn convolve(
+    x: &[f32],
+    cin: usize,
+    weight: &[f32],
+    contraction: &Contraction,
+    geometry: &ConvGeometry,
+) -> Vec<f32> {
+    match contraction {
+        Contraction::Expanded => {
+            let per_tile = (TILE_FLOATS / (NUM_KERNEL_POINTS * NUM_ANCHORS * cin)).max(1);
+            host::convolve_expanded(x, cin, weight, geometry, per_tile)
+        }
+        Contraction::Sums(rows) => {
+            let depth = rows.num_rows * cin;
+            if weight.len() <= TILED_WEIGHT_FLOATS {
+                let per_tile = (TILE_FLOATS / (NUM_ANCHORS * depth)).max(1);
+                host::convolve_tiled(x, cin, weight, geometry, rows, per_tile)
+            } else {
+                let per_chunk =
+                    (CHUNK_FLOATS / (NUM_ANCHORS * depth)).clamp(1, geometry.num_queries.max(1));
+                host::convolve_chunked(x, cin, weight, geometry, rows, per_chunk)
+            }
+        }
     }
 }
 

@@ -1,7 +1,7 @@
 //! The fixed (gradient-free) geometry of one convolution call: neighbour indices and kernel-point
 //! influences, computed in plain Rust with rayon and uploaded once (reference §3.2, §3.4).
 
-use std::sync::OnceLock;
+use std::sync::{Arc, OnceLock};
 
 use burn::prelude::*;
 use burn::tensor::{Int, TensorData};
@@ -72,7 +72,8 @@ impl NeighborIndices {
 }
 
 /// Neighbour indices and kernel influences of one convolution call, kept on the host (the
-/// fused kernels read them there) and uploaded as tensors once, on first use by the composed path.
+/// fused kernels read them there; shared, so that a training op's backward keeps them at no
+/// cost) and uploaded as tensors once, on first use by the composed path.
 ///
 /// # Shapes
 /// - `neighbors`: `(P * n)` flat support indices, sentinel `S` for padding;
@@ -86,9 +87,9 @@ pub struct ConvGeometry {
     /// Number of support points `S` (the sentinel value).
     pub num_support: usize,
     /// Flat neighbour indices into the zero-padded support features.
-    pub neighbors: Vec<usize>,
+    pub neighbors: Arc<[usize]>,
     /// Transposed influences `h[p, k, j]`, row-major.
-    pub influence: Vec<f32>,
+    pub influence: Arc<[f32]>,
     device: Device,
     tensors: OnceLock<(Tensor<1, Int>, Tensor<3>)>,
 }
@@ -152,8 +153,8 @@ impl ConvGeometry {
             num_queries: query_points.len(),
             num_neighbors: n,
             num_support: support_points.len(),
-            neighbors: neighbors.indices.clone(),
-            influence,
+            neighbors: neighbors.indices.as_slice().into(),
+            influence: influence.into(),
             device: device.clone(),
             tensors: OnceLock::new(),
         })
@@ -169,7 +170,7 @@ impl ConvGeometry {
                 ),
                 Tensor::from_data(
                     TensorData::new(
-                        self.influence.clone(),
+                        self.influence.to_vec(),
                         [self.num_queries, NUM_KERNEL_POINTS, self.num_neighbors],
                     ),
                     &self.device,

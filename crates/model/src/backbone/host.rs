@@ -9,14 +9,14 @@ use super::geometry::ConvGeometry;
 use super::tables::{NUM_ANCHORS, NUM_KERNEL_POINTS, WeightRows};
 
 /// Queries per rayon task (the per-query work is 10–100 µs).
-const QUERIES_PER_TASK: usize = 16;
+pub(super) const QUERIES_PER_TASK: usize = 16;
 /// Rows per partial sum of the GroupNorm statistics; partials are added in order, so the
 /// result does not depend on the thread count.
 const ROWS_PER_PARTIAL: usize = 4096;
 
 /// `members[r · rows + w]`: the (kernel point, input anchor) pairs `k · 6 + a` summed into
 /// `G[r, w]` (1, 2 or 4 of them).
-fn orbit_members(rows: &WeightRows) -> Vec<Vec<usize>> {
+pub(super) fn orbit_members(rows: &WeightRows) -> Vec<Vec<usize>> {
     let mut members = vec![Vec::new(); NUM_ANCHORS * rows.num_rows];
     for k in 0..NUM_KERNEL_POINTS {
         for a in 0..NUM_ANCHORS {
@@ -70,7 +70,7 @@ fn query_sums(
 
 /// The gathered, influence-weighted features `f = F[p]` (`(15, 6, Cin)`) of query `p`, see
 /// [`orbit_sums`]; `nonzero` is scratch for `15 · n` entries.
-fn query_gather(
+pub(super) fn query_gather(
     gathered: &mut [f32],
     p: usize,
     x: &[f32],
@@ -248,25 +248,33 @@ pub fn convolve_expanded(
 }
 
 /// Max over each query's neighbours, a zero row standing for the sentinel (the official
-/// `max_pool` pads with zeros).
+/// `max_pool` pads with zeros), and the support row each maximum came from (the first on ties;
+/// the sentinel `S` for the zero row).
 ///
 /// # Shapes
 /// - `x`: `(S, width)` row-major;
-/// - returns `(P, width)`.
-pub fn max_pool(x: &[f32], width: usize, geometry: &ConvGeometry) -> Vec<f32> {
+/// - returns `(P, width)` twice.
+pub fn max_pool(x: &[f32], width: usize, geometry: &ConvGeometry) -> (Vec<f32>, Vec<u32>) {
     let n = geometry.num_neighbors;
+    let sentinel = geometry.num_support as u32;
     let mut out = vec![f32::NEG_INFINITY; geometry.num_queries * width];
+    let mut sources = vec![sentinel; geometry.num_queries * width];
     out.par_chunks_mut(width)
+        .zip(sources.par_chunks_mut(width))
         .zip(geometry.neighbors.par_chunks(n))
-        .for_each(|(o, row)| {
+        .for_each(|((o, from), row)| {
             for &s in row {
-                match x.get(s * width..(s + 1) * width) {
-                    Some(xs) => o.iter_mut().zip(xs).for_each(|(m, &v)| *m = m.max(v)),
-                    None => o.iter_mut().for_each(|m| *m = m.max(0.0)),
+                let xs = x.get(s * width..(s + 1) * width);
+                for (c, (m, f)) in o.iter_mut().zip(from.iter_mut()).enumerate() {
+                    let v = xs.map_or(0.0, |xs| xs[c]);
+                    if v > *m {
+                        *m = v;
+                        *f = s as u32;
+                    }
                 }
             }
         });
-    out
+    (out, sources)
 }
 
 /// Per-channel `Σ_rows term(x[row, c], centre[c])` in `f64`, in fixed row blocks added in order
@@ -293,6 +301,24 @@ fn channel_sums(x: &[f32], centre: &[f64], square: bool) -> Vec<f64> {
         })
 }
 
+/// The per-channel mean and variance of `(M, C)` rows with statistics per group of
+/// `C / groups` channels over all M rows (mean, then the mean square of the centred values, in
+/// `f64`), as [`group_norm`] uses them.
+pub(super) fn group_statistics(x: &[f32], c: usize, groups: usize) -> (Vec<f64>, Vec<f64>) {
+    let per_group = c / groups;
+    let count = (x.len() / c * per_group) as f64;
+    let per_channel = |sums: Vec<f64>| -> Vec<f64> {
+        let by_group: Vec<f64> = sums
+            .chunks_exact(per_group)
+            .map(|g| g.iter().sum())
+            .collect();
+        (0..c).map(|ch| by_group[ch / per_group] / count).collect()
+    };
+    let means = per_channel(channel_sums(x, &vec![0.0; c], false));
+    let variances = per_channel(channel_sums(x, &means, true));
+    (means, variances)
+}
+
 /// GroupNorm of `(M, C)` rows in place, statistics per group of `C / groups` channels over all
 /// M rows (mean, then the mean square of the centred values, in `f64`), then the affine map and,
 /// with `slope`, LeakyReLU.
@@ -308,17 +334,7 @@ pub fn group_norm(
     slope: Option<f32>,
 ) {
     let c = weight.len();
-    let per_group = c / groups;
-    let count = (x.len() / c * per_group) as f64;
-    let per_channel = |sums: Vec<f64>| -> Vec<f64> {
-        let by_group: Vec<f64> = sums
-            .chunks_exact(per_group)
-            .map(|g| g.iter().sum())
-            .collect();
-        (0..c).map(|ch| by_group[ch / per_group] / count).collect()
-    };
-    let means = per_channel(channel_sums(x, &vec![0.0; c], false));
-    let variances = per_channel(channel_sums(x, &means, true));
+    let (means, variances) = group_statistics(x, c, groups);
     let (scale, shift): (Vec<f32>, Vec<f32>) = (0..c)
         .map(|ch| {
             let s = f64::from(weight[ch]) / (variances[ch] + eps).sqrt();

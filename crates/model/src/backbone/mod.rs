@@ -15,6 +15,7 @@
 //!
 //! Shapes: `N_i` stacked ref+src points of stage i, `A` = 6 anchors, `C` channels, `n` neighbours.
 
+mod backward;
 pub mod blocks;
 pub mod conv;
 pub mod geometry;
