@@ -11,6 +11,7 @@ pub use se3et_model as model;
 #[cfg(feature = "network")]
 pub mod network;
 pub use se3et_registration as registration;
+pub mod render;
 
 pub use se3et_cloud::PointCloud;
 pub use se3et_registration::pipeline::{FpfhPipelineConfig, RegistrationResult};
@@ -96,4 +97,49 @@ pub fn register(
             reason: "the se3et method needs the network feature and is wired by the model crate",
         }),
     }
+}
+
+/// The seed of one trial of a benchmark run: FNV-1a over the pair's identity and `role`
+/// (`"method"`, `"ref"`, `"src"`), mixed with the base seed (splitmix64 finaliser). `se3et eval`
+/// and the Python package's `evaluate` and Ray runner derive every per-pair seed this way, so
+/// their results agree pair by pair.
+pub fn trial_seed(
+    base: u64,
+    scene: &str,
+    ref_id: usize,
+    src_id: usize,
+    trial: usize,
+    role: &str,
+) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in format!("{scene}/{ref_id}/{src_id}/{trial}/{role}").bytes() {
+        h ^= u64::from(b);
+        h = h.wrapping_mul(0x0100_0000_01b3);
+    }
+    let mut z = h ^ base.wrapping_mul(0x9e37_79b9_7f4a_7c15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}
+
+/// Loads fragment `cloud_bin_<id>` of `scene`: `<root>/<scene>/cloud_bin_<id>.<ext>` for the first
+/// extension present of npy, ply, pcd, pth (`.pth` is the official distribution format, read by
+/// the data crate's safe pickle reader). `Ok(None)` when no file exists.
+///
+/// # Errors
+/// When the file exists but cannot be read.
+pub fn load_fragment(
+    root: &std::path::Path,
+    scene: &str,
+    id: usize,
+) -> Result<Option<PointCloud>, se3et_data::DataError> {
+    let dir = root.join(scene);
+    for ext in ["npy", "ply", "pcd", "pth"] {
+        let path = dir.join(format!("cloud_bin_{id}.{ext}"));
+        if path.is_file() {
+            let points = se3et_data::threedmatch::read_fragment(&path)?;
+            return Ok(Some(PointCloud::from_points(points)));
+        }
+    }
+    Ok(None)
 }

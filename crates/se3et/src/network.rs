@@ -11,7 +11,8 @@ use se3et_cloud::voxel::{VoxelMode, voxel_subsample_points};
 use se3et_model::burn::tensor::Device;
 use se3et_model::config::Se3etConfig;
 pub use se3et_model::peak_memory_bytes;
-use se3et_model::se3et::{Se3et, Se3etInput};
+use se3et_model::se3et::{Se3et, Se3etInput, StackedPyramid};
+use se3et_model::test_util::tensor_values;
 use se3et_registration::pipeline::{CorrespondencePoints, RegistrationResult};
 
 /// How [`register_se3et`] obtains and runs the model.
@@ -99,7 +100,7 @@ fn fitness(
 }
 
 /// Registers `src` onto `ref_` with the SE3ET network (reference §5: LGR or RANSAC as the config
-/// says).
+/// says), loading the model of `options` first.
 ///
 /// # Errors
 /// Unreadable config or weights, a config/weights mismatch, clouds too small for the pyramid,
@@ -114,6 +115,27 @@ pub fn register_se3et(
     let start = Instant::now();
     let model = load_model(options, &device)?;
     let load_ms = start.elapsed().as_secs_f64() * 1e3;
+    let mut result = register_with_model(&model, &device, ref_, src, options)?;
+    result.timings_ms.insert("load".to_string(), load_ms);
+    result
+        .timings_ms
+        .insert("total".to_string(), total.elapsed().as_secs_f64() * 1e3);
+    Ok(result)
+}
+
+/// [`register_se3et`] with a model already loaded (by [`load_model`] with the same `options`),
+/// so that many pairs share one load; `timings_ms` has no `load`, and `total` is this call's.
+///
+/// # Errors
+/// Clouds too small for the pyramid, or no correspondence surviving fine matching.
+pub fn register_with_model(
+    model: &Se3et,
+    device: &Device,
+    ref_: &PointCloud,
+    src: &PointCloud,
+    options: &NetworkOptions,
+) -> anyhow::Result<RegistrationResult> {
+    let total = Instant::now();
     let config = model.config().clone();
     let voxel = config.backbone.init_voxel_size as f32;
     let ref_points = network_input(ref_, voxel, "ref")?;
@@ -124,7 +146,7 @@ pub fn register_se3et(
                 ref_points: ref_points.clone(),
                 src_points: src_points.clone(),
             },
-            &device,
+            device,
         )
         .context("SE3ET forward")?;
 
@@ -163,7 +185,6 @@ pub fn register_se3et(
     }
 
     let mut timings_ms = std::collections::BTreeMap::new();
-    timings_ms.insert("load".to_string(), load_ms);
     if options.profile {
         for stage in ["pyramid", "backbone", "transformer", "matching", "pose"] {
             if let Some(&ms) = output.timings_ms.get(stage) {
@@ -193,6 +214,66 @@ pub fn register_se3et(
             ref_points: correspondences.ref_points.clone(),
             src_points: correspondences.src_points.clone(),
         }),
+    })
+}
+
+/// Per-point features of one cloud from the model's backbone.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CloudFeatures {
+    /// The fine points (pyramid stage 1), `(N_f, 3)`.
+    pub points_f: Vec<[f32; 3]>,
+    /// Their invariant features, row-major `(N_f, dim_f)`.
+    pub feats_f: Vec<f32>,
+    /// Width of a fine feature.
+    pub dim_f: usize,
+    /// The superpoints (last stage), `(N_c, 3)`.
+    pub points_c: Vec<[f32; 3]>,
+    /// Their equivariant features' maximum over the anchors (invariant), row-major `(N_c, dim_c)`.
+    pub feats_c: Vec<f32>,
+    /// Width of a superpoint feature.
+    pub dim_c: usize,
+}
+
+/// The backbone features of `cloud` alone, voxelised at the model's input voxel size. The
+/// backbone sees each cloud of a pair separately, so these are the features the network would
+/// compute for the cloud in any pair (before the transformer mixes the two clouds).
+///
+/// # Errors
+/// A cloud too small for the pyramid.
+pub fn cloud_features(
+    model: &Se3et,
+    device: &Device,
+    cloud: &PointCloud,
+) -> anyhow::Result<CloudFeatures> {
+    let config = model.config();
+    let points = network_input(cloud, config.backbone.init_voxel_size as f32, "input")?;
+    // The pyramid is built for a pair: the cloud is given as both, and its ref half kept.
+    let pyramid = se3et_cloud::pyramid::build_pyramid(&points, &points, &config.pyramid_config())
+        .context("building the neighbour pyramid")?;
+    let stacked = StackedPyramid::from_pyramid(&pyramid, device)?;
+    let backbone = model.backbone.forward(&stacked.input)?;
+    let last = pyramid.lengths.len() - 1;
+    let (num_f, num_c) = (pyramid.lengths[1][0], pyramid.lengths[last][0]);
+    let [_, dim_f] = backbone.feats_f.dims();
+    let [_, num_anchors, dim_c] = backbone.feats_c.dims();
+    let mut feats_f = tensor_values(&backbone.feats_f);
+    feats_f.truncate(num_f * dim_f);
+    let equivariant = tensor_values(&backbone.feats_c);
+    let feats_c = (0..num_c * dim_c)
+        .map(|i| {
+            let (row, channel) = (i / dim_c, i % dim_c);
+            (0..num_anchors)
+                .map(|a| equivariant[(row * num_anchors + a) * dim_c + channel])
+                .fold(f32::NEG_INFINITY, f32::max)
+        })
+        .collect();
+    Ok(CloudFeatures {
+        points_f: pyramid.points[1][..num_f].to_vec(),
+        feats_f,
+        dim_f,
+        points_c: pyramid.points[last][..num_c].to_vec(),
+        feats_c,
+        dim_c,
     })
 }
 

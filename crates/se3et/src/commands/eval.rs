@@ -4,12 +4,13 @@
 //! CSV of pairs with ground truth (`pairs.csv`, `3DMatch_pairs.csv`); fragments from
 //! `<fragments>/<scene>/cloud_bin_<k>.<ext>`. Each pair runs as one or more trials: trial 0 as
 //! given (both clouds rotated with `--rotated`), trials 1..=N with the src additionally rotated by
-//! a seeded random rotation (`--rotations N`). Writes `results.md`, `pairs.csv` and `pairs.json`.
+//! a seeded random rotation (`--rotations N`). Writes `results.md`, `pairs.csv`, `pairs.json` and
+//! `report.html` (a picture per pair in `images/`, success against overlap).
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::io::Write as _;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::Context;
 use nalgebra::{Isometry3, Rotation3, UnitQuaternion};
@@ -17,7 +18,6 @@ use rand::SeedableRng;
 use rand::rngs::StdRng;
 use serde::Serialize;
 
-use se3et::PointCloud;
 use se3et::geometry::so3;
 use se3et::registration::benchmark::{GroundTruthPair, read_benchmark_dir, read_pairs_csv};
 use se3et::registration::metrics::{
@@ -25,6 +25,7 @@ use se3et::registration::metrics::{
     rte_m, summarize_3dmatch,
 };
 use se3et::registration::pipeline::matrix_rows;
+use se3et::{PointCloud, load_fragment, trial_seed};
 
 use super::register::{MethodArgs, transform_cloud};
 
@@ -77,32 +78,12 @@ pub struct Args {
     /// At most this many pairs (after the scene filter).
     #[arg(long)]
     pub limit: Option<usize>,
-    /// Output directory for results.md, pairs.csv and pairs.json.
+    /// Output directory for results.md, pairs.csv, pairs.json and report.html (+ images/).
     #[arg(long, default_value = "eval-output")]
     pub output: PathBuf,
     /// Method flags.
     #[command(flatten)]
     pub method: MethodArgs,
-}
-
-/// Loads fragment `cloud_bin_<id>` of `scene`: `<root>/<scene>/cloud_bin_<id>.<ext>` for the first
-/// extension present (`.pth` is the official distribution format, read by the data crate's safe
-/// pickle reader). `Ok(None)` when no file exists.
-///
-/// # Errors
-/// When the file exists but cannot be read.
-pub fn load_fragment(root: &Path, scene: &str, id: usize) -> anyhow::Result<Option<PointCloud>> {
-    let dir = root.join(scene);
-    for ext in ["npy", "ply", "pcd", "pth"] {
-        let path = dir.join(format!("cloud_bin_{id}.{ext}"));
-        if !path.is_file() {
-            continue;
-        }
-        let points = se3et::data::threedmatch::read_fragment(&path)
-            .with_context(|| format!("cannot read fragment {}", path.display()))?;
-        return Ok(Some(PointCloud::from_points(points)));
-    }
-    Ok(None)
 }
 
 /// One evaluated trial (a row of pairs.csv / an entry of pairs.json).
@@ -146,26 +127,6 @@ pub struct TrialRecord {
     pub time_ms: f64,
     /// The method's error, when it failed.
     pub error: Option<String>,
-}
-
-/// FNV-1a over the pair's identity, mixed with the base seed (splitmix64 finaliser).
-fn trial_seed(
-    base: u64,
-    scene: &str,
-    ref_id: usize,
-    src_id: usize,
-    trial: usize,
-    role: &str,
-) -> u64 {
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    for b in format!("{scene}/{ref_id}/{src_id}/{trial}/{role}").bytes() {
-        h ^= u64::from(b);
-        h = h.wrapping_mul(0x0100_0000_01b3);
-    }
-    let mut z = h ^ base.wrapping_mul(0x9e37_79b9_7f4a_7c15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-    z ^ (z >> 31)
 }
 
 fn sample_rotation(sampler: RotationSampler, seed: u64) -> Rotation3<f64> {
@@ -217,8 +178,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let mut available = Vec::new();
     let mut num_skipped = 0usize;
     for pair in &pairs {
-        let ref_cloud = load_fragment(&args.fragments, &pair.scene, pair.ref_id)?;
-        let src_cloud = load_fragment(&args.fragments, &pair.scene, pair.src_id)?;
+        let ref_cloud = load_fragment(&args.fragments, &pair.scene, pair.ref_id)
+            .context("cannot read a fragment")?;
+        let src_cloud = load_fragment(&args.fragments, &pair.scene, pair.src_id)
+            .context("cannot read a fragment")?;
         match (ref_cloud, src_cloud) {
             (Some(r), Some(s)) => available.push((pair, r, s)),
             _ => num_skipped += 1,
@@ -270,6 +233,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     write("results.md", table.clone())?;
     write("pairs.csv", csv_text(&records))?;
     write("pairs.json", serde_json::to_string_pretty(&records)? + "\n")?;
+    super::report::write(&args.output, &records, &available, &table)?;
     let mut out = std::io::stdout().lock();
     write!(out, "{table}")?;
     writeln!(out, "per-trial results in {}", args.output.display())?;

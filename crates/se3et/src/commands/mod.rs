@@ -6,4 +6,5 @@ pub mod equivariance;
 pub mod eval;
 pub mod info;
 pub mod register;
+pub mod report;
 pub mod synth;

@@ -122,6 +122,12 @@ pub struct Args {
     /// Ground truth `ref_from_src` as a 4x4 text file (4 rows of 4 numbers); prints RRE and RTE.
     #[arg(long)]
     pub gt: Option<PathBuf>,
+    /// Draw the pair before and after alignment, from two viewpoints, into this PNG.
+    #[arg(long)]
+    pub render: Option<PathBuf>,
+    /// With --render: leave the correspondences out of the picture.
+    #[arg(long)]
+    pub render_no_correspondences: bool,
 }
 
 /// Reads a 4x4 transform written as 4 rows of 4 whitespace- or comma-separated numbers.
@@ -247,6 +253,20 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if let Some(path) = &args.output_aligned {
         se3et::cloud::io::write(path, &transform_cloud(&src_cloud, &result.ref_from_src))
             .with_context(|| format!("cannot write {}", path.display()))?;
+    }
+    if let Some(path) = &args.render {
+        let config = se3et::render::RenderConfig {
+            correspondences: !args.render_no_correspondences,
+            ..se3et::render::RenderConfig::default()
+        };
+        se3et::render::render_registration(
+            &ref_cloud.points,
+            &src_cloud.points,
+            &result.ref_from_src,
+            result.correspondences.as_ref(),
+            &config,
+            path,
+        )?;
     }
     Ok(())
 }

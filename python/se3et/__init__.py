@@ -1,0 +1,187 @@
+"""se3et: SE(3)-equivariant registration of two partial point clouds, from Python.
+
+A binding of the se3et Rust library (SE3ET, Lin, Zhu, Ghaffari, RA-L 2024, and the classical
+FPFH + RANSAC + ICP pipeline). Clouds are (N, 3) numpy arrays (float32 or float64, any memory
+layout), objects with a ``.points`` attribute (an Open3D ``PointCloud``; Open3D itself is not
+needed) or paths to PLY, PCD, NPY, XYZ/TXT/CSV or KITTI ``.bin`` files.
+
+    >>> import se3et
+    >>> result = se3et.register("data/demo/ref.npy", "data/demo/src.npy")
+    >>> result.ref_from_src            # 4x4 float64: p_ref = T @ [p_src, 1]
+
+Computations release the GIL and run on a rayon thread pool (``set_num_threads``). Errors are
+``Se3etError`` subclasses carrying the Rust error's message.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from typing import Any, Dict, List, Optional, Union
+
+import numpy as np
+
+from . import _se3et
+from ._se3et import (
+    ConfigError,
+    FormatError,
+    InvalidInputError,
+    IoError,
+    RegistrationFailed,
+    RegistrationResult,
+    Se3etError,
+    WeightsError,
+    get_num_threads,
+    set_num_threads,
+)
+
+__all__ = [
+    "ConfigError",
+    "FormatError",
+    "InvalidInputError",
+    "IoError",
+    "Model",
+    "RegistrationFailed",
+    "RegistrationResult",
+    "Se3etError",
+    "WeightsError",
+    "evaluate",
+    "get_num_threads",
+    "read_cloud",
+    "read_pairs",
+    "register",
+    "rre_rte",
+    "set_num_threads",
+    "voxel_downsample",
+    "write_cloud",
+]
+
+__version__ = "0.1.0"
+
+CloudLike = Union[np.ndarray, "os.PathLike[str]", str, Any]
+
+
+def _cloud(cloud: CloudLike) -> Any:
+    """A path (str or os.PathLike) as it is, anything else as a numpy array."""
+    if isinstance(cloud, (str, os.PathLike)):
+        return os.fspath(cloud)
+    if hasattr(cloud, "points") and not isinstance(cloud, np.ndarray):
+        cloud = cloud.points  # Open3D PointCloud: a Vector3dVector
+    try:
+        return np.asarray(cloud)
+    except Exception as error:  # ragged lists and other non-arrays
+        raise InvalidInputError(f"expected an (N, 3) array, an Open3D PointCloud or a path: {error}") from None
+
+
+def _options(options: Dict[str, Any]) -> str:
+    try:
+        return json.dumps({k: (os.fspath(v) if isinstance(v, os.PathLike) else v) for k, v in options.items()})
+    except TypeError as error:
+        raise ConfigError(f"options must be JSON values (numbers, strings, booleans, dicts): {error}") from None
+
+
+def register(ref: CloudLike, src: CloudLike, method: str = "fpfh", **options: Any) -> RegistrationResult:
+    """Registers ``src`` onto ``ref``; the result's ``ref_from_src`` maps src points into the ref frame.
+
+    ``method="fpfh"`` (default): the classical pipeline; ``options`` are fields of the Rust
+    ``FpfhPipelineConfig`` (``voxel_size_m``, ``seed``, ``icp_refine``, ``ransac={...}``, ...),
+    unknown ones raise ``ConfigError``.
+
+    ``method="se3et"``: the network, loaded for this call (use ``Model`` to load it once);
+    options ``config`` (TOML path, required), ``weights`` (safetensors path) or
+    ``random_init=True`` with ``seed`` (no trained weights are published; random weights give
+    meaningless estimates, flagged in ``warnings`` and ``reliable=False``), ``profile``.
+    """
+    return _se3et.register(_cloud(ref), _cloud(src), method, _options(options))
+
+
+def read_cloud(path: Union[str, "os.PathLike[str]"]) -> np.ndarray:
+    """Reads a cloud file (format by extension) into an (N, 3) float32 array."""
+    return _se3et.read_cloud(os.fspath(path))
+
+
+def write_cloud(path: Union[str, "os.PathLike[str]"], points: CloudLike) -> None:
+    """Writes (N, 3) points to a cloud file; the format comes from the extension."""
+    _se3et.write_cloud(os.fspath(path), _cloud(points))
+
+
+def voxel_downsample(points: CloudLike, voxel_size: float, mode: str = "nearest") -> np.ndarray:
+    """Deterministic voxel-grid subsampling: ``mode="nearest"`` keeps the real point nearest each
+    voxel's centroid (the SE3ET reference rule), ``"centroid"`` the centroid (Open3D's rule)."""
+    return _se3et.voxel_downsample(_cloud(points), float(voxel_size), mode)
+
+
+def read_pairs(pairs_csv: Union[str, "os.PathLike[str]"]) -> List[Dict[str, Any]]:
+    """The pairs of a pairs CSV (``scene, ref_id, src_id, [benchmark], t00..t33``, as
+    ``se3et eval --pairs`` reads it): dicts with ``scene``, ``ref_id``, ``src_id``,
+    ``gt_ref_from_src`` (4x4 rows), ``overlap`` and ``benchmark``."""
+    return json.loads(_se3et.read_pairs(os.fspath(pairs_csv)))
+
+
+def evaluate(
+    pairs_csv: Union[str, "os.PathLike[str]", List[Dict[str, Any]]],
+    fragments: Union[str, "os.PathLike[str]"],
+    method: str = "fpfh",
+    *,
+    limit: Optional[int] = None,
+    model: Optional["Model"] = None,
+    **options: Any,
+) -> List[Dict[str, Any]]:
+    """Registers every pair of a table (a pairs CSV path or ``read_pairs`` dicts) and scores it
+    against its ground truth, sequentially, as trial 0 of ``se3et eval`` (same per-pair seeds,
+    derived from ``seed``): one record per pair with ``est_ref_from_src``, ``rre_deg``,
+    ``rte_m``, ``success`` (RRE < 15° and RTE < 0.3 m), ``reliable``, ``inlier_ratio_gt``,
+    ``time_ms``, and ``error``/``error_type`` for a pair that failed (the others still run).
+
+    Fragments are ``<fragments>/<scene>/cloud_bin_<id>.{npy,ply,pcd,pth}``. With ``model``
+    (a loaded ``Model``), the network runs without reloading per pair.
+    """
+    pairs = read_pairs(pairs_csv) if isinstance(pairs_csv, (str, os.PathLike)) else list(pairs_csv)
+    if limit is not None:
+        pairs = pairs[:limit]
+    root = os.fspath(fragments)
+    if model is not None:
+        return [json.loads(model._model.evaluate_pair(root, json.dumps(p))) for p in pairs]
+    encoded = _options(options)
+    return [json.loads(_se3et.evaluate_pair(root, json.dumps(p), method, encoded)) for p in pairs]
+
+
+def rre_rte(estimate: np.ndarray, gt: np.ndarray) -> "tuple[float, float]":
+    """Relative rotation error (degrees) and translation error (metres) of a 4x4 estimate."""
+    estimate, gt = np.asarray(estimate, dtype=np.float64), np.asarray(gt, dtype=np.float64)
+    cos = (np.trace(estimate[:3, :3].T @ gt[:3, :3]) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))), float(np.linalg.norm(gt[:3, 3] - estimate[:3, 3]))
+
+
+class Model:
+    """The SE3ET network, loaded once: ``Model(config, weights)`` or, as no trained weights are
+    published yet, ``Model(config, random_init=True, seed=1)`` (random weights: estimates are
+    meaningless, and each result says so in ``warnings``)."""
+
+    def __init__(
+        self,
+        config: Union[str, "os.PathLike[str]"],
+        weights: Optional[Union[str, "os.PathLike[str]"]] = None,
+        *,
+        random_init: bool = False,
+        seed: int = 0,
+    ) -> None:
+        self._model = _se3et.Model(
+            os.fspath(config), None if weights is None else os.fspath(weights), random_init=random_init, seed=seed
+        )
+
+    @property
+    def random_init(self) -> bool:
+        """Whether the weights are random."""
+        return self._model.random_init
+
+    def register(self, ref: CloudLike, src: CloudLike) -> RegistrationResult:
+        """Registers ``src`` onto ``ref`` with this model (as ``register(..., method="se3et")``)."""
+        return self._model.register(_cloud(ref), _cloud(src))
+
+    def features(self, cloud: CloudLike) -> Dict[str, np.ndarray]:
+        """The backbone features of one cloud, voxelised at the model's input voxel size:
+        ``points_f`` (N_f, 3) and invariant ``feats_f`` (N_f, D_f) at the fine stage,
+        ``points_c`` (N_c, 3) and ``feats_c`` (N_c, D_c, the equivariant superpoint features'
+        maximum over anchors)."""
+        return self._model.features(_cloud(cloud))

@@ -1,0 +1,47 @@
+"""Type stubs of the se3et package."""
+
+import os
+from typing import Any, Dict, List, Optional, Tuple, Union
+
+import numpy as np
+import numpy.typing as npt
+
+from ._se3et import (
+    ConfigError as ConfigError,
+    FormatError as FormatError,
+    InvalidInputError as InvalidInputError,
+    IoError as IoError,
+    RegistrationFailed as RegistrationFailed,
+    RegistrationResult as RegistrationResult,
+    Se3etError as Se3etError,
+    WeightsError as WeightsError,
+    get_num_threads as get_num_threads,
+    set_num_threads as set_num_threads,
+)
+
+__version__: str
+PathLike = Union[str, "os.PathLike[str]"]
+CloudLike = Union[npt.ArrayLike, PathLike, Any]
+
+def register(ref: CloudLike, src: CloudLike, method: str = "fpfh", **options: Any) -> RegistrationResult: ...
+def read_cloud(path: PathLike) -> npt.NDArray[np.float32]: ...
+def write_cloud(path: PathLike, points: CloudLike) -> None: ...
+def voxel_downsample(points: CloudLike, voxel_size: float, mode: str = "nearest") -> npt.NDArray[np.float32]: ...
+def read_pairs(pairs_csv: PathLike) -> List[Dict[str, Any]]: ...
+def evaluate(
+    pairs_csv: Union[PathLike, List[Dict[str, Any]]],
+    fragments: PathLike,
+    method: str = "fpfh",
+    *,
+    limit: Optional[int] = None,
+    model: Optional[Model] = None,
+    **options: Any,
+) -> List[Dict[str, Any]]: ...
+def rre_rte(estimate: npt.ArrayLike, gt: npt.ArrayLike) -> Tuple[float, float]: ...
+
+class Model:
+    def __init__(self, config: PathLike, weights: Optional[PathLike] = None, *, random_init: bool = False, seed: int = 0) -> None: ...
+    @property
+    def random_init(self) -> bool: ...
+    def register(self, ref: CloudLike, src: CloudLike) -> RegistrationResult: ...
+    def features(self, cloud: CloudLike) -> Dict[str, npt.NDArray[np.float32]]: ...

@@ -1,0 +1,46 @@
+"""The network as an object, on the tiny config with random weights (no trained weights exist)."""
+
+import numpy as np
+import pytest
+
+import se3et
+from conftest import TINY_CONFIG, demo_crop
+
+
+@pytest.fixture(scope="module")
+def crops(demo):
+    ref, src, _ = demo
+    return demo_crop(ref, 1500), demo_crop(src, 1500)
+
+
+@pytest.fixture(scope="module")
+def model():
+    return se3et.Model(TINY_CONFIG, random_init=True, seed=5)
+
+
+def test_random_weights_register_and_say_so(model, crops):
+    ref, src = crops
+    assert model.random_init
+    result = model.register(ref, src)
+    assert result.method == "se3et" and not result.reliable
+    assert any("random weights" in w for w in result.warnings)
+    assert result.num_correspondences > 0
+    # One load, many pairs: the same model gives the same answer, and so does a fresh load with
+    # the same seed through se3et.register.
+    np.testing.assert_array_equal(model.register(ref, src).ref_from_src, result.ref_from_src)
+    again = se3et.register(ref, src, method="se3et", config=str(TINY_CONFIG), random_init=True, seed=5)
+    np.testing.assert_array_equal(again.ref_from_src, result.ref_from_src)
+    assert "load" in again.timings_ms and "load" not in result.timings_ms
+
+
+def test_features_are_per_point_and_deterministic(model, crops):
+    ref, _ = crops
+    features = model.features(ref)
+    assert features["points_f"].shape[0] == features["feats_f"].shape[0] > 0
+    assert features["points_c"].shape[0] == features["feats_c"].shape[0] > 0
+    assert features["points_f"].shape[0] >= features["points_c"].shape[0]
+    assert np.isfinite(features["feats_f"]).all() and np.isfinite(features["feats_c"]).all()
+    assert np.ptp(features["feats_f"], axis=0).max() > 0
+    again = model.features(ref)
+    for key in features:
+        np.testing.assert_array_equal(features[key], again[key], err_msg=key)
