@@ -12,6 +12,7 @@ same without ICP. Success: RRE < 15 deg and RTE < 0.3 m. Prints a Markdown table
 
 import argparse
 import os
+import sys
 import time
 
 import numpy as np
@@ -19,22 +20,14 @@ import open3d as o3d
 
 import se3et
 
-VOXEL = 0.05
-DISTANCE = 1.5 * VOXEL
-reg = o3d.pipelines.registration
+# The Open3D pipeline of the Rust peer comparison, reused as it is.
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "crates", "registration",
+                                "benches", "peers"))
+from open3d_fpfh_pipeline import DISTANCE, prepare, reg  # noqa: E402
 
 
 def open3d_register(ref, src, seed):
     o3d.utility.random.seed(seed % (2**31))
-
-    def prepare(points):
-        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
-        down = pcd.voxel_down_sample(VOXEL)
-        down.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * VOXEL, max_nn=30))
-        down.orient_normals_towards_camera_location()
-        fpfh = reg.compute_fpfh_feature(down, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * VOXEL, max_nn=100))
-        return down, fpfh
-
     ref_down, ref_fpfh = prepare(ref)
     src_down, src_fpfh = prepare(src)
     result = reg.registration_ransac_based_on_feature_matching(
