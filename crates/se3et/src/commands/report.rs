@@ -85,10 +85,10 @@ pub fn write(
             (None, true) => "success".into(),
             (None, false) => "failure".into(),
         };
-        let _ = write!(
+        let _ = writeln!(
             figures,
             "<figure><img src=\"images/{name}\" alt=\"{scene} {r}-{s}\" width=\"480\" height=\"480\">\
-             <figcaption>{scene} {r}–{s}: {verdict}, RRE {rre:.2}°, RTE {rte:.3} m, overlap {overlap}</figcaption></figure>\n",
+             <figcaption>{scene} {r}–{s}: {verdict}, RRE {rre:.2}°, RTE {rte:.3} m, overlap {overlap}</figcaption></figure>",
             scene = escape(&pair.scene),
             r = pair.ref_id,
             s = pair.src_id,
