@@ -127,7 +127,7 @@ fn main() {
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
     println!(
         "\nFPFH baseline (register_fpfh defaults, voxel {} m), success = RRE < 15 deg and RTE < 0.3 m, seed {seed}, {scene_index} scenes, {:.0} s",
-        config.voxel_size_m,
+        config.voxel_size,
         start.elapsed().as_secs_f64()
     );
     println!(

@@ -9,6 +9,8 @@ pub mod matching;
 pub mod metrics;
 pub mod normals;
 pub mod pipeline;
+pub mod plausibility;
 pub mod ransac;
+pub mod scale;
 
 pub use error::RegistrationError;

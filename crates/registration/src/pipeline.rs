@@ -1,12 +1,14 @@
 //! The global FPFH pipeline (the Open3D global-registration tutorial, with our own stages):
 //!
-//! 1. voxel-subsample both clouds (5 cm for 3DMatch);
+//! 0. the voxel size, from the clouds unless given ([`crate::scale`]; 5 cm on 3DMatch fragments);
+//! 1. voxel-subsample both clouds;
 //! 2. estimate normals (hybrid search, 2 voxels, 30 neighbours), oriented towards the origin;
 //! 3. FPFH (hybrid search, 5 voxels, 100 neighbours);
 //! 4. mutual nearest neighbours in feature space;
 //! 5. correspondence RANSAC (1.5 voxels, edge-length and distance checkers, 100k iterations,
 //!    confidence 0.999);
-//! 6. point-to-plane ICP on the subsampled clouds (0.4 voxels).
+//! 6. point-to-plane ICP on the subsampled clouds (0.4 voxels);
+//! 7. the plausibility checks on the input clouds ([`crate::plausibility`]).
 //!
 //! The result is a [`RegistrationResult`], the struct every registration method returns.
 
@@ -24,9 +26,11 @@ use crate::fpfh::{FpfhConfig, compute_fpfh};
 use crate::icp::{Icp, IcpConfig, IcpMethod};
 use crate::matching::{MatchConfig, match_features};
 use crate::normals::{
-    NeighborSearch, NormalConfig, NormalOrientation, PointIndex, check_points, estimate_normals,
+    NeighborSearch, NormalConfig, NormalOrientation, check_points, estimate_normals,
 };
+use crate::plausibility::{Plausibility, PlausibilityConfig, check_plausibility};
 use crate::ransac::{CorrespondenceRansac, RansacConfig};
+use crate::scale::{AutoVoxelConfig, VoxelChoice, choose_voxel_size, measure_cloud};
 
 /// The outcome of a registration, whatever the method (FPFH pipeline or the SE3ET network).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -46,15 +50,116 @@ pub struct RegistrationResult {
     pub reliable: bool,
     /// Why the result may be unreliable, or what the pipeline had to work around.
     pub warnings: Vec<String>,
-    /// Share of (subsampled) src points with a ref point within the inlier threshold under
-    /// `ref_from_src` (Open3D's `fitness`).
+    /// Share of src points with a ref point within the inlier threshold under `ref_from_src`
+    /// (Open3D's `fitness`); for the FPFH pipeline that of [`Plausibility`], on the input clouds
+    /// at a threshold tied to their point spacing.
     pub fitness: f64,
     /// RMSE of those nearest-neighbour distances, metres (Open3D's `inlier_rmse`).
     pub inlier_rmse_m: f64,
+    /// The voxel size the method worked at, metres in the input's frame (FPFH: its voxel; SE3ET:
+    /// the model's first voxel divided by `scale_factor`).
+    #[serde(default)]
+    pub voxel_size_m: f64,
+    /// Where `voxel_size_m` came from.
+    #[serde(default)]
+    pub voxel_size_source: VoxelSource,
+    /// The factor the input coordinates were multiplied by before the method ran (1 when not
+    /// rescaled); `ref_from_src` is mapped back to the input's units.
+    #[serde(default = "unit_scale")]
+    pub scale_factor: f64,
+    /// The plausibility checks behind `reliable` (FPFH pipeline).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub plausibility: Option<Plausibility>,
     /// The putative correspondences as points (for IR/FMR against a ground truth); not
     /// serialised, `None` when the method does not expose them.
     #[serde(skip)]
     pub correspondences: Option<CorrespondencePoints>,
+}
+
+fn unit_scale() -> f64 {
+    1.0
+}
+
+/// Where a result's voxel size came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum VoxelSource {
+    /// Chosen from the clouds ([`crate::scale`]).
+    #[default]
+    Auto,
+    /// Given by the user.
+    User,
+    /// The model's configuration (SE3ET), after rescaling the input.
+    Model,
+}
+
+/// The voxel size of the FPFH pipeline: chosen from the clouds, or given in metres.
+///
+/// Serialised as `"auto"` or a number of metres.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(try_from = "VoxelSizeRepr", into = "VoxelSizeRepr")]
+pub enum VoxelSize {
+    /// Chosen from both clouds by [`choose_voxel_size`].
+    #[default]
+    Auto,
+    /// This many metres.
+    Fixed(f32),
+}
+
+#[derive(Serialize, Deserialize)]
+#[serde(untagged)]
+enum VoxelSizeRepr {
+    Metres(f32),
+    Word(String),
+}
+
+impl TryFrom<VoxelSizeRepr> for VoxelSize {
+    type Error = String;
+
+    fn try_from(repr: VoxelSizeRepr) -> Result<Self, String> {
+        match repr {
+            VoxelSizeRepr::Metres(m) => Ok(Self::Fixed(m)),
+            VoxelSizeRepr::Word(w) if w == "auto" => Ok(Self::Auto),
+            VoxelSizeRepr::Word(w) => {
+                Err(format!("voxel size must be \"auto\" or metres, got `{w}`"))
+            }
+        }
+    }
+}
+
+impl From<VoxelSize> for VoxelSizeRepr {
+    fn from(v: VoxelSize) -> Self {
+        match v {
+            VoxelSize::Auto => Self::Word("auto".into()),
+            VoxelSize::Fixed(m) => Self::Metres(m),
+        }
+    }
+}
+
+impl std::str::FromStr for VoxelSize {
+    type Err = String;
+
+    /// `auto` or a positive number of metres.
+    fn from_str(s: &str) -> Result<Self, String> {
+        if s == "auto" {
+            return Ok(Self::Auto);
+        }
+        match s.parse::<f32>() {
+            Ok(m) if m.is_finite() && m > 0.0 => Ok(Self::Fixed(m)),
+            _ => Err(format!(
+                "expected `auto` or a positive number of metres, got `{s}`"
+            )),
+        }
+    }
+}
+
+impl std::fmt::Display for VoxelSize {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Auto => f.write_str("auto"),
+            Self::Fixed(m) => write!(f, "{m}"),
+        }
+    }
 }
 
 /// Putative correspondences as point pairs: row `i` of both is one correspondence.
@@ -90,21 +195,22 @@ pub mod isometry_rows {
     }
 }
 
-/// When a pipeline result is flagged unreliable.
+/// When a pipeline result is flagged unreliable (besides [`PlausibilityConfig`]).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct ReliabilityConfig {
     /// Fewest RANSAC inliers for a trusted estimate. Default 12.
     pub min_inliers: usize,
-    /// Lowest `fitness` for a trusted estimate. Default 0.05.
-    pub min_fitness: f64,
+    /// Fewest points of a subsampled cloud: fewer means the voxel is too coarse for the cloud.
+    /// Default 100.
+    pub min_subsampled_points: usize,
 }
 
 impl Default for ReliabilityConfig {
     fn default() -> Self {
         Self {
             min_inliers: 12,
-            min_fitness: 0.05,
+            min_subsampled_points: 100,
         }
     }
 }
@@ -113,8 +219,11 @@ impl Default for ReliabilityConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct FpfhPipelineConfig {
-    /// Voxel size in metres (3DMatch: 0.05).
-    pub voxel_size_m: f32,
+    /// Voxel size: `auto` (default, chosen from both clouds by `auto_voxel`) or metres (3DMatch:
+    /// 0.05, what auto chooses on its fragments).
+    pub voxel_size: VoxelSize,
+    /// How the automatic voxel size is chosen.
+    pub auto_voxel: AutoVoxelConfig,
     /// Voxel rule. Default: centroid, as Open3D's `voxel_down_sample`.
     pub voxel_mode: VoxelMode,
     /// Normal search radius, in voxels (default 2).
@@ -127,13 +236,12 @@ pub struct FpfhPipelineConfig {
     pub feature_radius_factor: f64,
     /// FPFH search neighbour cap (default 100).
     pub feature_max_nn: usize,
-    /// RANSAC inlier threshold, in voxels (default 1.5); also the threshold of `inlier_ratio`
-    /// and `fitness`.
+    /// RANSAC inlier threshold, in voxels (default 1.5); also the threshold of `inlier_ratio`.
     pub distance_threshold_factor: f64,
     /// Feature matching (default: mutual, KD-tree, one-way fallback below 9 mutual pairs).
     pub matching: MatchConfig,
     /// Correspondence RANSAC. Its `distance_threshold_m` and `seed` are replaced by
-    /// `distance_threshold_factor × voxel_size_m` and `seed`. Default: the Open3D tutorial's
+    /// `distance_threshold_factor` × the voxel size and `seed`. Default: the Open3D tutorial's
     /// 3 points, 100,000 iterations, confidence 0.999, edge-length checker 0.9, distance checker.
     pub ransac: RansacConfig,
     /// Refine with point-to-plane ICP on the subsampled clouds (default true).
@@ -146,12 +254,15 @@ pub struct FpfhPipelineConfig {
     pub seed: u64,
     /// When the result is flagged unreliable.
     pub reliability: ReliabilityConfig,
+    /// The plausibility checks on the input clouds.
+    pub plausibility: PlausibilityConfig,
 }
 
 impl Default for FpfhPipelineConfig {
     fn default() -> Self {
         Self {
-            voxel_size_m: 0.05,
+            voxel_size: VoxelSize::Auto,
+            auto_voxel: AutoVoxelConfig::default(),
             voxel_mode: VoxelMode::Centroid,
             normal_radius_factor: 2.0,
             normal_max_nn: 30,
@@ -172,16 +283,12 @@ impl Default for FpfhPipelineConfig {
             icp_max_iterations: 30,
             seed: 0,
             reliability: ReliabilityConfig::default(),
+            plausibility: PlausibilityConfig::default(),
         }
     }
 }
 
 impl FpfhPipelineConfig {
-    /// The RANSAC inlier threshold in metres.
-    pub fn distance_threshold_m(&self) -> f64 {
-        self.distance_threshold_factor * f64::from(self.voxel_size_m)
-    }
-
     fn validate(&self) -> Result<(), RegistrationError> {
         let invalid = |field, value: f64| {
             Err(RegistrationError::InvalidConfig {
@@ -190,8 +297,10 @@ impl FpfhPipelineConfig {
             })
         };
         let positive = |v: f64| v.is_finite() && v > 0.0;
-        if !positive(f64::from(self.voxel_size_m)) {
-            return invalid("voxel_size_m", f64::from(self.voxel_size_m));
+        if let VoxelSize::Fixed(m) = self.voxel_size
+            && !positive(f64::from(m))
+        {
+            return invalid("voxel_size", f64::from(m));
         }
         for (field, value) in [
             ("normal_radius_factor", self.normal_radius_factor),
@@ -240,8 +349,9 @@ impl Stopwatch {
 
 /// Registers `src` onto `ref_` with the global FPFH pipeline.
 ///
-/// Returns a result with `reliable: false` and warnings when RANSAC found too few inliers or the
-/// clouds barely overlap under the estimate; it never returns an identity it did not estimate.
+/// Returns a result with `reliable: false` and warnings when RANSAC found too few inliers, the
+/// voxel is too coarse for the clouds, or the estimate fails a plausibility check
+/// ([`crate::plausibility`]); it never returns an identity it did not estimate.
 ///
 /// # Errors
 /// [`RegistrationError::EmptyInput`] / [`RegistrationError::NonFinite`] for empty or non-finite
@@ -256,8 +366,6 @@ pub fn register_fpfh(
     config.validate()?;
     check_points(&ref_.points, "ref cloud")?;
     check_points(&src.points, "src cloud")?;
-    let voxel = f64::from(config.voxel_size_m);
-    let threshold = config.distance_threshold_m();
     let mut clock = Stopwatch::new();
     let mut warnings = Vec::new();
     if ref_.points == src.points {
@@ -265,9 +373,35 @@ pub fn register_fpfh(
         warnings.push("ref and src are the same cloud: the estimate is the identity".to_owned());
     }
 
+    // 0. Scale: the voxel size and the point spacing the plausibility checks are tied to.
+    let (voxel_size_m, voxel_size_source, ref_scale, src_scale) = match config.voxel_size {
+        VoxelSize::Auto => {
+            let VoxelChoice {
+                voxel_size_m,
+                ref_scale,
+                src_scale,
+                ..
+            } = choose_voxel_size(&ref_.points, &src.points, &config.auto_voxel)?;
+            (voxel_size_m, VoxelSource::Auto, ref_scale, src_scale)
+        }
+        VoxelSize::Fixed(m) => {
+            let sample = config.auto_voxel.sample_points;
+            (
+                m,
+                VoxelSource::User,
+                measure_cloud(&ref_.points, sample, "ref cloud")?,
+                measure_cloud(&src.points, sample, "src cloud")?,
+            )
+        }
+    };
+    let spacing = ref_scale.spacing_m.max(src_scale.spacing_m);
+    let voxel = f64::from(voxel_size_m);
+    let threshold = config.distance_threshold_factor * voxel;
+    clock.lap("scale");
+
     // 1. Voxel subsampling.
     let subsample = |cloud: &PointCloud, what: &'static str| {
-        let points = voxel_subsample_points(&cloud.points, config.voxel_size_m, config.voxel_mode)
+        let points = voxel_subsample_points(&cloud.points, voxel_size_m, config.voxel_mode)
             .map_err(|e| RegistrationError::Pipeline {
                 stage: "voxel",
                 reason: format!("{what}: {e}"),
@@ -284,6 +418,17 @@ pub fn register_fpfh(
     let ref_points = subsample(ref_, "ref cloud after voxel subsampling")?;
     let src_points = subsample(src, "src cloud after voxel subsampling")?;
     clock.lap("voxel");
+    let fewest = ref_points.len().min(src_points.len());
+    let coarse_voxel = fewest < config.reliability.min_subsampled_points;
+    if coarse_voxel {
+        warnings.push(format!(
+            "the voxel ({voxel_size_m} m) is too coarse for these clouds: one keeps only {fewest} \
+             points (fewer than {}; extent {:.3} m, point spacing {:.4} m); try --voxel-size auto",
+            config.reliability.min_subsampled_points,
+            ref_scale.extent_m.max(src_scale.extent_m),
+            spacing
+        ));
+    }
 
     // 2. Normals.
     let normal_config = NormalConfig {
@@ -361,16 +506,18 @@ pub fn register_fpfh(
         &ref_from_src,
         threshold,
     );
-    let (fitness, inlier_rmse_m) =
-        fitness_and_rmse(&ref_points, &src_points, &ref_from_src, threshold)?;
-    if fitness < config.reliability.min_fitness {
-        warnings.push(format!(
-            "only {:.1}% of src points lie within {threshold:.3} m of ref under the estimate",
-            fitness * 100.0
-        ));
-    }
+    let plausibility = check_plausibility(
+        &ref_.points,
+        &src.points,
+        &ref_from_src,
+        spacing,
+        &config.plausibility,
+    )?;
+    clock.lap("plausibility");
+    warnings.extend(plausibility.failures.iter().cloned());
     let reliable = coarse.num_inliers >= config.reliability.min_inliers
-        && fitness >= config.reliability.min_fitness;
+        && !coarse_voxel
+        && plausibility.passed();
     for w in &warnings {
         tracing::warn!("register_fpfh: {w}");
     }
@@ -382,8 +529,12 @@ pub fn register_fpfh(
         timings_ms: clock.finish(),
         reliable,
         warnings,
-        fitness,
-        inlier_rmse_m,
+        fitness: plausibility.fitness,
+        inlier_rmse_m: plausibility.inlier_rmse_m,
+        voxel_size_m: voxel,
+        voxel_size_source,
+        scale_factor: 1.0,
+        plausibility: Some(plausibility),
         correspondences: Some(CorrespondencePoints {
             ref_points: matches.pairs.iter().map(|p| ref_points[p[1]]).collect(),
             src_points: matches.pairs.iter().map(|p| src_points[p[0]]).collect(),
@@ -417,36 +568,6 @@ fn correspondence_inlier_ratio(
         })
         .count();
     inliers as f64 / pairs.len() as f64
-}
-
-/// Open3D's `evaluate_registration`: share of src points with a ref point within `threshold`,
-/// and the RMSE of those distances.
-fn fitness_and_rmse(
-    ref_points: &[[f32; 3]],
-    src_points: &[[f32; 3]],
-    ref_from_src: &Isometry3<f64>,
-    threshold: f64,
-) -> Result<(f64, f64), RegistrationError> {
-    let index = PointIndex::new(ref_points)?;
-    let search = NeighborSearch::Knn { k: 1 };
-    let mut out = Vec::new();
-    let (mut count, mut sum_sq) = (0usize, 0.0f64);
-    for p in src_points {
-        let q = apply(ref_from_src, p);
-        index.search(&[q.x, q.y, q.z], &search, &mut out);
-        if let Some(&(_, d2)) = out.first()
-            && d2 < threshold * threshold
-        {
-            count += 1;
-            sum_sq += d2;
-        }
-    }
-    let rmse = if count > 0 {
-        (sum_sq / count as f64).sqrt()
-    } else {
-        0.0
-    };
-    Ok((count as f64 / src_points.len() as f64, rmse))
 }
 
 /// A row-major 4x4 of an isometry.

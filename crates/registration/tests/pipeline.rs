@@ -7,7 +7,9 @@ use nalgebra::{Isometry3, Matrix4, Translation3, UnitQuaternion, Vector3};
 use se3et_cloud::PointCloud;
 use se3et_registration::RegistrationError;
 use se3et_registration::metrics::{rre_deg, rte_m};
-use se3et_registration::pipeline::{FpfhPipelineConfig, RegistrationResult, register_fpfh};
+use se3et_registration::pipeline::{
+    FpfhPipelineConfig, RegistrationResult, VoxelSize, VoxelSource, register_fpfh,
+};
 
 fn demo(name: &str) -> PointCloud {
     let path = Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -152,7 +154,7 @@ fn empty_tiny_and_non_finite_clouds_give_typed_errors() {
         Err(RegistrationError::NonFinite { index: 10, .. })
     ));
     let bad_voxel = FpfhPipelineConfig {
-        voxel_size_m: 0.0,
+        voxel_size: VoxelSize::Fixed(0.0),
         ..config
     };
     assert!(matches!(
@@ -177,6 +179,10 @@ fn registration_result_json_has_the_contract_fields_and_round_trips() {
         warnings: vec![],
         fitness: 0.5,
         inlier_rmse_m: 0.01,
+        voxel_size_m: 0.05,
+        voxel_size_source: VoxelSource::User,
+        scale_factor: 1.0,
+        plausibility: None,
         correspondences: None,
     };
     let json = serde_json::to_value(&result).unwrap();

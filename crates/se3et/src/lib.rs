@@ -13,7 +13,7 @@ pub mod network;
 pub use se3et_registration as registration;
 
 pub use se3et_cloud::PointCloud;
-pub use se3et_registration::pipeline::{FpfhPipelineConfig, RegistrationResult};
+pub use se3et_registration::pipeline::{FpfhPipelineConfig, RegistrationResult, VoxelSize};
 
 use serde::{Deserialize, Serialize};
 
@@ -38,13 +38,41 @@ impl Method {
     }
 }
 
+/// How the input of the learned method is brought to the model's scale.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum InputScale {
+    /// From the clouds' point spacing against the model's first voxel, rounded to a power of two
+    /// (so that rescaling is exact in floating point).
+    #[default]
+    Auto,
+    /// Multiply the input coordinates by this factor (`1`: no rescaling).
+    Factor(f64),
+}
+
+impl std::str::FromStr for InputScale {
+    type Err = String;
+
+    /// `auto` or a positive factor.
+    fn from_str(s: &str) -> Result<Self, String> {
+        if s == "auto" {
+            return Ok(Self::Auto);
+        }
+        match s.parse::<f64>() {
+            Ok(f) if f.is_finite() && f > 0.0 => Ok(Self::Factor(f)),
+            _ => Err(format!("expected `auto` or a positive factor, got `{s}`")),
+        }
+    }
+}
+
 /// Options of [`register`].
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct RegisterOptions {
     /// Which method registers the clouds (default: FPFH).
     pub method: Method,
-    /// Settings of the FPFH pipeline (used by [`Method::Fpfh`]).
+    /// Settings of the FPFH pipeline (used by [`Method::Fpfh`]); the voxel size defaults to
+    /// `auto`, chosen from the clouds.
     pub fpfh: FpfhPipelineConfig,
 }
 

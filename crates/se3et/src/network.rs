@@ -12,7 +12,10 @@ use se3et_model::burn::tensor::Device;
 use se3et_model::config::Se3etConfig;
 pub use se3et_model::peak_memory_bytes;
 use se3et_model::se3et::{Se3et, Se3etInput};
-use se3et_registration::pipeline::{CorrespondencePoints, RegistrationResult};
+use se3et_registration::pipeline::{CorrespondencePoints, RegistrationResult, VoxelSource};
+use se3et_registration::scale::{AutoVoxelConfig, measure_cloud};
+
+use crate::InputScale;
 
 /// How [`register_se3et`] obtains and runs the model.
 #[derive(Debug, Clone, PartialEq)]
@@ -27,6 +30,59 @@ pub struct NetworkOptions {
     pub seed: u64,
     /// Add `peak_memory_bytes` (process VmHWM) and the network stages to `timings_ms`.
     pub profile: bool,
+    /// How the input is brought to the model's scale (default: auto).
+    pub scale: InputScale,
+}
+
+/// Median point spacing of a cloud voxel-sampled at the model's first voxel, in those voxels:
+/// the density the model is trained for. Measured on the 3DMatch test fragments, which are
+/// voxelised at the 2.5 cm of the indoor configs (median nearest-neighbour distance 1.2 cm).
+pub const TRAINED_SPACING_PER_VOXEL: f64 = 0.48;
+
+/// The factor that brings `ref_` and `src` to the model's scale: `scale` itself when given, else
+/// the power of two nearest (in log) to `TRAINED_SPACING_PER_VOXEL × init_voxel_size_m / s`,
+/// where `s` is the larger point spacing of the two clouds ([`measure_cloud`]).
+///
+/// A power of two makes the rescaling exact in floating point: a cloud scaled by 2^k registers
+/// to exactly the pose of the unscaled one, mapped back. The spacing tells the scale of clouds
+/// sampled like the model's training data (voxelised); a cloud much denser than that is taken
+/// as smaller than it is: voxelise it first or give the factor.
+///
+/// # Errors
+/// A factor that is not finite and positive, or clouds whose spacing cannot be measured.
+pub fn input_scale_factor(
+    ref_: &PointCloud,
+    src: &PointCloud,
+    init_voxel_size_m: f64,
+    scale: InputScale,
+) -> anyhow::Result<f64> {
+    match scale {
+        InputScale::Factor(f) => {
+            anyhow::ensure!(
+                f.is_finite() && f > 0.0,
+                "--scale must be `auto` or a positive factor, got {f}"
+            );
+            Ok(f)
+        }
+        InputScale::Auto => {
+            let sample = AutoVoxelConfig::default().sample_points;
+            let spacing = measure_cloud(&ref_.points, sample, "ref cloud")?
+                .spacing_m
+                .max(measure_cloud(&src.points, sample, "src cloud")?.spacing_m);
+            anyhow::ensure!(
+                spacing > 0.0,
+                "--scale auto: all points coincide, no spacing to measure"
+            );
+            let ratio = TRAINED_SPACING_PER_VOXEL * init_voxel_size_m / spacing;
+            Ok(2f64.powi(ratio.log2().round() as i32))
+        }
+    }
+}
+
+/// `points` multiplied by `factor`.
+fn scaled(points: &[[f32; 3]], factor: f64) -> Vec<[f32; 3]> {
+    let f = factor as f32;
+    points.iter().map(|p| p.map(|c| c * f)).collect()
 }
 
 /// Loads the model of `options` on `device`: weights from `weights_path`, or random weights
@@ -57,14 +113,14 @@ pub fn load_model(options: &NetworkOptions, device: &Device) -> anyhow::Result<S
     }
 }
 
-/// The clouds' points voxelised at the model's input voxel size (the network expects inputs
+/// The (rescaled) points voxelised at the model's input voxel size (the network expects inputs
 /// at `backbone.init_voxel_size`; already voxelised clouds are kept nearly unchanged).
 fn network_input(
-    cloud: &PointCloud,
+    points: &[[f32; 3]],
     voxel_size_m: f32,
     what: &str,
 ) -> anyhow::Result<Vec<[f32; 3]>> {
-    voxel_subsample_points(&cloud.points, voxel_size_m, VoxelMode::NearestToCentroid)
+    voxel_subsample_points(points, voxel_size_m, VoxelMode::NearestToCentroid)
         .with_context(|| format!("voxelising the {what} cloud"))
 }
 
@@ -115,9 +171,10 @@ pub fn register_se3et(
     let model = load_model(options, &device)?;
     let load_ms = start.elapsed().as_secs_f64() * 1e3;
     let config = model.config().clone();
+    let factor = input_scale_factor(ref_, src, config.backbone.init_voxel_size, options.scale)?;
     let voxel = config.backbone.init_voxel_size as f32;
-    let ref_points = network_input(ref_, voxel, "ref")?;
-    let src_points = network_input(src, voxel, "src")?;
+    let ref_points = network_input(&scaled(&ref_.points, factor), voxel, "ref")?;
+    let src_points = network_input(&scaled(&src.points, factor), voxel, "src")?;
     let output = model
         .forward(
             Se3etInput::Clouds {
@@ -144,6 +201,13 @@ pub fn register_se3et(
     let (fit, inlier_rmse_m) = fitness(&ref_points, &src_points, &output.ref_from_src, radius)?;
 
     let mut warnings = Vec::new();
+    if factor != 1.0 {
+        warnings.push(format!(
+            "input scaled by {factor} to the model's scale (first voxel {} m); the pose is mapped \
+             back",
+            config.backbone.init_voxel_size
+        ));
+    }
     if options.random_init {
         warnings.push(format!(
             "random weights (--random-init, seed {}): the estimate is meaningless",
@@ -179,8 +243,12 @@ pub fn register_se3et(
     }
     timings_ms.insert("total".to_string(), total.elapsed().as_secs_f64() * 1e3);
 
+    // p_ref f = R (p_src f) + t, so in the input's units p_ref = R p_src + t / f.
+    let mut ref_from_src = output.ref_from_src;
+    ref_from_src.translation.vector /= factor;
+    let unscale = |points: &[[f32; 3]]| scaled(points, 1.0 / factor);
     Ok(RegistrationResult {
-        ref_from_src: output.ref_from_src,
+        ref_from_src,
         method: "se3et".to_string(),
         num_correspondences,
         inlier_ratio,
@@ -188,10 +256,14 @@ pub fn register_se3et(
         reliable: !options.random_init && num_inliers >= 3 && !correspondences.used_fallback,
         warnings,
         fitness: fit,
-        inlier_rmse_m,
+        inlier_rmse_m: inlier_rmse_m / factor,
+        voxel_size_m: config.backbone.init_voxel_size / factor,
+        voxel_size_source: VoxelSource::Model,
+        scale_factor: factor,
+        plausibility: None,
         correspondences: Some(CorrespondencePoints {
-            ref_points: correspondences.ref_points.clone(),
-            src_points: correspondences.src_points.clone(),
+            ref_points: unscale(&correspondences.ref_points),
+            src_points: unscale(&correspondences.src_points),
         }),
     })
 }
@@ -220,6 +292,7 @@ mod tests {
             random_init: true,
             seed: 5,
             profile: true,
+            scale: InputScale::Factor(1.0),
         }
     }
 
@@ -250,6 +323,46 @@ mod tests {
         // Same seed, same weights, same answer.
         let again = register_se3et(&ref_, &src, &tiny_options()).unwrap();
         assert_eq!(again.ref_from_src, result.ref_from_src);
+    }
+
+    #[test]
+    fn a_pair_scaled_by_a_power_of_two_registers_to_the_unscaled_pose_mapped_back() {
+        let ref_ = demo_crop("ref.npy", 1500);
+        let src = demo_crop("src.npy", 1500);
+        // The demo pair has the density of the model's training data: auto leaves it alone.
+        assert_eq!(
+            input_scale_factor(&ref_, &src, 0.025, InputScale::Auto).unwrap(),
+            1.0
+        );
+        let unscaled = register_se3et(&ref_, &src, &tiny_options()).unwrap();
+        assert_eq!(unscaled.scale_factor, 1.0);
+        for f in [0.125f64, 8.0] {
+            let times_f = |c: &PointCloud| PointCloud::from_points(scaled(&c.points, f));
+            let options = NetworkOptions {
+                scale: InputScale::Auto,
+                ..tiny_options()
+            };
+            let result = register_se3et(&times_f(&ref_), &times_f(&src), &options).unwrap();
+            // Auto undoes the scaling exactly, so the network sees the unscaled clouds bit for bit.
+            assert_eq!(result.scale_factor, 1.0 / f);
+            assert_eq!(result.ref_from_src.rotation, unscaled.ref_from_src.rotation);
+            assert_eq!(
+                result.ref_from_src.translation.vector,
+                unscaled.ref_from_src.translation.vector * f
+            );
+            assert_eq!(result.voxel_size_m, 0.025 * f);
+            assert!((result.inlier_rmse_m - unscaled.inlier_rmse_m * f).abs() < 1e-9 * f);
+            assert!(
+                result
+                    .warnings
+                    .iter()
+                    .any(|w| w.contains("input scaled by"))
+            );
+        }
+        assert!(
+            input_scale_factor(&ref_, &src, 0.025, InputScale::Factor(0.0)).is_err(),
+            "a zero factor is refused"
+        );
     }
 
     #[test]

@@ -260,3 +260,85 @@ fn register_with_the_network_and_random_weights_says_so_and_writes_the_profile()
         );
     }
 }
+
+/// `(RRE, RTE, voxel)` of `se3et register` with default flags on `ref`, `src` and `gt`.
+fn register_default(dir: &Path, ref_: &Path, src: &Path, gt: &Path) -> (f64, f64, f64) {
+    let json = dir.join("result.json");
+    let (ok, stdout, stderr) = se3et(&[
+        "register",
+        ref_.to_str().unwrap(),
+        src.to_str().unwrap(),
+        "--gt",
+        gt.to_str().unwrap(),
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    assert!(ok, "{stderr}");
+    assert!(stdout.contains("(auto)"), "{stdout}");
+    let value: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(value["voxel_size_source"], "auto");
+    assert_eq!(value["reliable"], true, "{value}");
+    (
+        value["rre_deg"].as_f64().unwrap(),
+        value["rte_m"].as_f64().unwrap(),
+        value["voxel_size_m"].as_f64().unwrap(),
+    )
+}
+
+#[test]
+fn register_with_default_flags_handles_the_demo_pair_scaled_by_a_tenth_and_by_ten() {
+    let dir = tempfile::tempdir().unwrap();
+    let (rre, rte, voxel) = register_default(
+        dir.path(),
+        &demo("ref.npy"),
+        &demo("src.npy"),
+        &demo("ref_from_src.txt"),
+    );
+    let gt: Vec<f64> = std::fs::read_to_string(demo("ref_from_src.txt"))
+        .unwrap()
+        .split_whitespace()
+        .map(|t| t.parse().unwrap())
+        .collect();
+    for factor in [0.1f32, 10.0] {
+        // Coordinates multiplied by the factor: the ground truth's translation scales with them.
+        let sub = dir.path().join(format!("x{factor}"));
+        std::fs::create_dir_all(&sub).unwrap();
+        for name in ["ref.npy", "src.npy"] {
+            let mut cloud = se3et::cloud::io::read(demo(name)).unwrap();
+            for p in &mut cloud.points {
+                *p = p.map(|c| c * factor);
+            }
+            se3et::cloud::io::write(sub.join(name), &cloud).unwrap();
+        }
+        let scaled_gt: Vec<String> = gt
+            .iter()
+            .enumerate()
+            .map(|(k, v)| {
+                let v = if k % 4 == 3 && k < 12 {
+                    v * f64::from(factor)
+                } else {
+                    *v
+                };
+                v.to_string()
+            })
+            .collect();
+        std::fs::write(sub.join("gt.txt"), scaled_gt.join(" ")).unwrap();
+        let (rre_s, rte_s, voxel_s) = register_default(
+            &sub,
+            &sub.join("ref.npy"),
+            &sub.join("src.npy"),
+            &sub.join("gt.txt"),
+        );
+        let factor = f64::from(factor);
+        eprintln!(
+            "x{factor}: RRE {rre_s:.3} deg, RTE {rte_s:.5} m, voxel {voxel_s} m (unscaled: {rre:.3}, {rte:.4}, {voxel})"
+        );
+        // The voxel follows the scale (within one step of its ladder) ...
+        let ratio = voxel_s / (voxel * factor);
+        assert!((0.74..=1.34).contains(&ratio), "{voxel_s} vs {voxel}");
+        // ... and the pair registers as well as unscaled (errors in units of the scale).
+        assert!(rre_s < rre + 1.0, "RRE {rre_s} vs {rre}");
+        assert!(rte_s / factor < rte + 0.02, "RTE {rte_s} vs {rte}");
+    }
+}

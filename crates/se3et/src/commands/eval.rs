@@ -17,7 +17,6 @@ use rand::SeedableRng;
 use rand::rngs::StdRng;
 use serde::Serialize;
 
-use se3et::PointCloud;
 use se3et::geometry::so3;
 use se3et::registration::benchmark::{GroundTruthPair, read_benchmark_dir, read_pairs_csv};
 use se3et::registration::metrics::{
@@ -25,6 +24,8 @@ use se3et::registration::metrics::{
     rte_m, summarize_3dmatch,
 };
 use se3et::registration::pipeline::matrix_rows;
+use se3et::registration::plausibility::Plausibility;
+use se3et::{PointCloud, VoxelSize};
 
 use super::register::{MethodArgs, transform_cloud};
 
@@ -146,6 +147,12 @@ pub struct TrialRecord {
     pub time_ms: f64,
     /// The method's error, when it failed.
     pub error: Option<String>,
+    /// The voxel size the method worked at, metres (null when it failed).
+    pub voxel_size_m: Option<f64>,
+    /// The method's warnings (why a result is unreliable).
+    pub warnings: Vec<String>,
+    /// The plausibility checks behind `reliable` (FPFH).
+    pub plausibility: Option<Plausibility>,
 }
 
 /// FNV-1a over the pair's identity, mixed with the base seed (splitmix64 finaliser).
@@ -336,6 +343,9 @@ fn run_trial(
         num_correspondences: 0,
         time_ms: f64::NAN,
         error: None,
+        voxel_size_m: None,
+        warnings: Vec::new(),
+        plausibility: None,
     };
     match outcome {
         Ok(result) => {
@@ -354,6 +364,9 @@ fn run_trial(
             record.reliable = result.reliable;
             record.num_correspondences = result.num_correspondences;
             record.time_ms = result.timings_ms.get("total").copied().unwrap_or(f64::NAN);
+            record.voxel_size_m = Some(result.voxel_size_m);
+            record.warnings = result.warnings;
+            record.plausibility = result.plausibility;
         }
         Err(e) => record.error = Some(format!("{e:#}")),
     }
@@ -447,10 +460,14 @@ fn markdown_table(records: &[TrialRecord], args: &Args, num_skipped: usize) -> S
             args.rotation_sampler
         ),
     };
+    let voxel = match args.method.voxel_size {
+        VoxelSize::Auto => "auto".to_string(),
+        VoxelSize::Fixed(m) => format!("{m} m"),
+    };
     let _ = writeln!(
         s,
-        "method `{:?}`, voxel {} m, seed {}, protocol: {protocol}; {num_skipped} pairs skipped (fragments absent)\n",
-        args.method.method, args.method.voxel_size, args.method.seed
+        "method `{:?}`, voxel {voxel}, seed {}, protocol: {protocol}; {num_skipped} pairs skipped (fragments absent)\n",
+        args.method.method, args.method.seed
     );
     s.push_str(
         "| benchmark / scene | scenes | successes | success % (RRE<15°, RTE<0.3 m) | RR % (gt.info) | RRE ° | RTE m | IR % | FMR % | time ms | errors |\n",
@@ -478,6 +495,17 @@ fn markdown_table(records: &[TrialRecord], args: &Args, num_skipped: usize) -> S
         let all: Vec<&TrialRecord> = records.iter().collect();
         s.push_str(&table_row("**all** (scene mean)", &all, true));
     }
+    let flagged = records.iter().filter(|r| r.reliable).count();
+    let correct = records.iter().filter(|r| r.success).count();
+    let both = records.iter().filter(|r| r.reliable && r.success).count();
+    let share = |k: usize, n: usize| fmt(100.0 * k as f64 / n as f64, 1);
+    let _ = writeln!(
+        s,
+        "\nReliable flag: {flagged} trials flagged reliable, {both} of them correct (precision {} %); \
+         {correct} correct, {both} of them flagged reliable ({} %).",
+        share(both, flagged),
+        share(both, correct)
+    );
     s.push_str(
         "\nRRE/RTE are over successful trials; RR (gt.info) uses the 3DMatch covariance criterion on non-consecutive pairs \
          (with rotations the gt.info covariance stays in the unrotated frame, as in the reference); IR at 0.1 m, FMR at IR ≥ 5 %.\n",

@@ -1,12 +1,17 @@
 //! `se3et register`: register two clouds and print `ref_from_src`.
 
+use std::fmt::Write as _;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use nalgebra::{Isometry3, Matrix4};
 use se3et::registration::metrics::{rre_deg, rte_m};
-use se3et::{FpfhPipelineConfig, Method, PointCloud, RegisterOptions, RegistrationResult};
+use se3et::registration::pipeline::VoxelSource;
+use se3et::{
+    FpfhPipelineConfig, InputScale, Method, PointCloud, RegisterOptions, RegistrationResult,
+    VoxelSize,
+};
 
 /// Registration methods on the command line.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -23,9 +28,15 @@ pub struct MethodArgs {
     /// Registration method.
     #[arg(long, value_enum, default_value_t = MethodArg::Fpfh)]
     pub method: MethodArg,
-    /// Voxel size of the FPFH pipeline, metres (radii and thresholds scale with it).
-    #[arg(long, default_value_t = 0.05)]
-    pub voxel_size: f32,
+    /// Voxel size of the FPFH pipeline: `auto` (chosen from the two clouds' point spacing,
+    /// extent and point count) or metres; its radii and thresholds scale with it.
+    #[arg(long, default_value = "auto")]
+    pub voxel_size: VoxelSize,
+    /// (--method se3et) factor the input coordinates are multiplied by to match the model's scale:
+    /// `auto` (from the clouds' point spacing against the model's first voxel) or a number
+    /// (`1` turns rescaling off); the pose is mapped back to the input's units.
+    #[arg(long, default_value = "auto")]
+    pub scale: InputScale,
     /// Seed of every random choice (RANSAC sampling).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -50,7 +61,7 @@ impl MethodArgs {
     /// The FPFH pipeline settings these flags select.
     pub fn fpfh_config(&self) -> FpfhPipelineConfig {
         FpfhPipelineConfig {
-            voxel_size_m: self.voxel_size,
+            voxel_size: self.voxel_size,
             seed: self.seed,
             icp_refine: !self.no_icp,
             ..FpfhPipelineConfig::default()
@@ -91,6 +102,7 @@ impl MethodArgs {
                     random_init: self.random_init,
                     seed,
                     profile: self.profile,
+                    scale: self.scale,
                 };
                 se3et::network::register_se3et(ref_, src, &options)
             }
@@ -176,6 +188,14 @@ pub fn transform_cloud(cloud: &PointCloud, t: &Isometry3<f64>) -> PointCloud {
     }
 }
 
+/// `auto`, `user` or `model`, as in the JSON.
+fn source_name(source: VoxelSource) -> String {
+    serde_json::to_value(source)
+        .ok()
+        .and_then(|v| v.as_str().map(str::to_owned))
+        .unwrap_or_default()
+}
+
 /// One-line summary of a result.
 pub fn summary_line(result: &RegistrationResult) -> String {
     let total = result.timings_ms.get("total").copied().unwrap_or(f64::NAN);
@@ -187,6 +207,15 @@ pub fn summary_line(result: &RegistrationResult) -> String {
         result.fitness,
         result.inlier_rmse_m
     );
+    let _ = write!(
+        line,
+        "; voxel {:.4} m ({})",
+        result.voxel_size_m,
+        source_name(result.voxel_size_source)
+    );
+    if result.scale_factor != 1.0 {
+        let _ = write!(line, ", input scaled by {}", result.scale_factor);
+    }
     if !result.reliable {
         line.push_str(" [UNRELIABLE]");
     }
