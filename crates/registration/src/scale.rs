@@ -233,7 +233,7 @@ pub fn choose_voxel_size(
     let extent = ref_scale.extent_m.max(src_scale.extent_m);
     // The sparser cloud sets the floor: below its spacing it keeps every point.
     let spacing = ref_scale.spacing_m.max(src_scale.spacing_m);
-    if !(extent > 0.0) {
+    if extent <= 0.0 {
         return Err(RegistrationError::Pipeline {
             stage: "scale",
             reason: "all points of a cloud coincide: no scale to measure".into(),
