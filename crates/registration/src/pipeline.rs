@@ -93,6 +93,17 @@ pub enum VoxelSource {
     Model,
 }
 
+impl VoxelSource {
+    /// The name used in results: `auto`, `user` or `model`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Auto => "auto",
+            Self::User => "user",
+            Self::Model => "model",
+        }
+    }
+}
+
 /// The voxel size of the FPFH pipeline: chosen from the clouds, or given in metres.
 ///
 /// Serialised as `"auto"` or a number of metres.

@@ -105,6 +105,19 @@ fn register_reports_incomplete_network_options_missing_files_and_bad_ground_trut
         ]);
         assert!(!ok && stderr.contains("--random-init"), "{stderr}");
     }
+    for (flag, value) in [("--voxel-size", "0"), ("--scale", "0")] {
+        let (ok, _, stderr) = se3et(&[
+            "register",
+            ref_.to_str().unwrap(),
+            src.to_str().unwrap(),
+            flag,
+            value,
+        ]);
+        assert!(
+            !ok && stderr.contains("expected `auto` or a positive"),
+            "{stderr}"
+        );
+    }
     let (ok, _, stderr) = se3et(&["register", ref_.to_str().unwrap(), "/nonexistent/cloud.npy"]);
     assert!(!ok && stderr.contains("/nonexistent/cloud.npy"), "{stderr}");
     let dir = tempfile::tempdir().unwrap();

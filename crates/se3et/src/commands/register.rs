@@ -7,7 +7,6 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use nalgebra::{Isometry3, Matrix4};
 use se3et::registration::metrics::{rre_deg, rte_m};
-use se3et::registration::pipeline::VoxelSource;
 use se3et::{
     FpfhPipelineConfig, InputScale, Method, PointCloud, RegisterOptions, RegistrationResult,
     VoxelSize,
@@ -188,14 +187,6 @@ pub fn transform_cloud(cloud: &PointCloud, t: &Isometry3<f64>) -> PointCloud {
     }
 }
 
-/// `auto`, `user` or `model`, as in the JSON.
-fn source_name(source: VoxelSource) -> String {
-    serde_json::to_value(source)
-        .ok()
-        .and_then(|v| v.as_str().map(str::to_owned))
-        .unwrap_or_default()
-}
-
 /// One-line summary of a result.
 pub fn summary_line(result: &RegistrationResult) -> String {
     let total = result.timings_ms.get("total").copied().unwrap_or(f64::NAN);
@@ -211,7 +202,7 @@ pub fn summary_line(result: &RegistrationResult) -> String {
         line,
         "; voxel {:.4} m ({})",
         result.voxel_size_m,
-        source_name(result.voxel_size_source)
+        result.voxel_size_source.name()
     );
     if result.scale_factor != 1.0 {
         let _ = write!(line, ", input scaled by {}", result.scale_factor);
