@@ -183,8 +183,8 @@ pub fn check_plausibility(
     } else {
         if inlier_rmse_m > config.max_rmse_ratio * threshold {
             failures.push(format!(
-                "the inlier RMSE ({inlier_rmse_m:.4} m) is {:.0}% of the inlier distance \
-                 {threshold:.4} m (at most {:.0}%): the surfaces cross rather than coincide",
+                "the inlier RMSE ({inlier_rmse_m:.4} m) is {:.1}% of the inlier distance \
+                 {threshold:.4} m (at most {:.1}%): the surfaces cross rather than coincide",
                 100.0 * inlier_rmse_m / threshold,
                 100.0 * config.max_rmse_ratio
             ));
