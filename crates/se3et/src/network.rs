@@ -284,6 +284,9 @@ mod tests {
         PointCloud::from_points(cloud.points)
     }
 
+    /// Random initialisation seeds the device's one RNG: tests that draw weights take turns.
+    static DEVICE_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
     fn tiny_options() -> NetworkOptions {
         NetworkOptions {
             config_path: std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -298,6 +301,9 @@ mod tests {
 
     #[test]
     fn register_se3et_with_random_weights_warns_and_profiles_every_stage() {
+        let _turn = DEVICE_RNG
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
         let ref_ = demo_crop("ref.npy", 1500);
         let src = demo_crop("src.npy", 1500);
         let result = register_se3et(&ref_, &src, &tiny_options()).unwrap();
@@ -327,6 +333,9 @@ mod tests {
 
     #[test]
     fn a_pair_scaled_by_a_power_of_two_registers_to_the_unscaled_pose_mapped_back() {
+        let _turn = DEVICE_RNG
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
         let ref_ = demo_crop("ref.npy", 1500);
         let src = demo_crop("src.npy", 1500);
         // The demo pair has the density of the model's training data: auto leaves it alone.
