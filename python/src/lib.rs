@@ -27,7 +27,7 @@ use se3et::registration::benchmark::{GroundTruthPair, read_pairs_csv};
 use se3et::registration::metrics::{INLIER_RADIUS_3DMATCH_M, inlier_ratio, rre_deg, rte_m};
 use se3et::registration::pipeline::{CorrespondencePoints, matrix_rows};
 use se3et::render::{RenderConfig, RenderError, render_registration};
-use se3et::{FpfhPipelineConfig, Method, PointCloud, RegisterOptions};
+use se3et::{FpfhPipelineConfig, InputScale, Method, PointCloud, RegisterOptions};
 
 create_exception!(
     se3et,
@@ -372,6 +372,17 @@ impl MethodOptions {
                         .get("profile")
                         .and_then(serde_json::Value::as_bool)
                         .unwrap_or(false),
+                    scale: match object.get("scale") {
+                        None => InputScale::Auto,
+                        Some(serde_json::Value::Number(f)) => {
+                            InputScale::Factor(f.as_f64().unwrap_or(f64::NAN))
+                        }
+                        Some(other) => other
+                            .as_str()
+                            .unwrap_or_default()
+                            .parse()
+                            .map_err(BindingError::config)?,
+                    },
                 };
                 check_weights(&options)?;
                 Ok(Self::Se3et(options))
@@ -848,6 +859,7 @@ impl Model {
             random_init,
             seed,
             profile: false,
+            scale: InputScale::Auto,
         };
         let load_options = options.clone();
         let loaded = compute(py, move || {

@@ -197,6 +197,7 @@ mod imp {
             random_init: args.random_init,
             seed: args.seed,
             profile: false,
+            scale: se3et::InputScale::Factor(1.0),
         };
         let model = load_model(&options, &device)?;
         let config = model.config().clone();
