@@ -1,8 +1,9 @@
 //! Model configuration: one TOML file per model, with the section and key names of the
 //! official experiment configs (reference §1.2): `backbone.*`, `geotransformer.*`,
 //! `coarse_matching.*`, `fine_matching.*`, `model.*`, `epn.*`, plus `neighbors.*` (the
-//! calibrated neighbour limits, which the official code computes at run time) and `pose.*`
-//! (LGR or RANSAC at inference).
+//! calibrated neighbour limits, which the official code computes at run time), `pose.*`
+//! (LGR or RANSAC at inference) and `loss.*` (the official `coarse_loss.*`, `fine_loss.*` and
+//! `loss.*` training keys in one section).
 //!
 //! The shipped files are `configs/*.toml` in the repository; [`Se3etConfig`] has a constructor
 //! for each, and a test keeps the two identical.
@@ -14,6 +15,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::ModelError;
 use crate::backbone::{BackboneConfig, WeightParametrization};
+use crate::loss::LossConfig;
 use crate::matching::{CoarseMatchingConfig, FineMatchingConfig};
 use crate::transformer::{BlockKind, PositiveMap, TransformerConfig};
 
@@ -153,6 +155,9 @@ pub struct Se3etConfig {
     /// Pose estimator.
     #[serde(default)]
     pub pose: PoseSection,
+    /// Training losses (official `coarse_loss.*`, `fine_loss.*`, `loss.*`).
+    #[serde(default)]
+    pub loss: LossConfig,
 }
 
 impl Se3etConfig {
@@ -172,6 +177,7 @@ impl Se3etConfig {
             epn: EpnSection::default(),
             neighbors: NeighborSection::default(),
             pose: PoseSection::default(),
+            loss: LossConfig::default(),
         }
     }
 
@@ -263,6 +269,7 @@ impl Se3etConfig {
                 ransac_n: 4,
                 ..PoseSection::default()
             },
+            loss: LossConfig::kitti(),
             ..base
         }
     }
@@ -359,6 +366,7 @@ impl Se3etConfig {
         let bad = |message: String| Err(ModelError::Config(message));
         self.backbone.validate()?;
         self.geotransformer.validate()?;
+        self.loss.validate()?;
         let epn = &self.epn;
         if (epn.kanchor, epn.quotient_factor, epn.num_kernel_points) != (6, 4, 15) {
             return bad(format!(

@@ -9,7 +9,7 @@
 //!                                   └─▶ scores / √C_f ──OT──▶ mutual top-k ──LGR──▶ ref_from_src
 //! ```
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
 use std::time::Instant;
 
@@ -21,11 +21,14 @@ use se3et_cloud::pyramid::{Pyramid, build_pyramid};
 use crate::ModelError;
 use crate::backbone::{BackboneInput, BackboneOutput, E2pn};
 use crate::config::{PoseEstimator, Se3etConfig};
+use crate::loss::{coarse_matching_loss, fine_matching_loss};
+use crate::matching::procrustes::transform_point;
 use crate::matching::{
     CoarseMatches, FineMatches, LearnableLogOptimalTransport, NodePartition,
     OptimalTransportConfig, PatchPairs, fine_matching_and_lgr, point_to_node_partition,
     superpoint_matching,
 };
+use crate::supervision::{NodeCorrespondences, PatchSet, node_correspondences, training_targets};
 use crate::transformer::{GeometricTransformer, TransformerInput, TransformerOutput};
 use crate::weights::{
     DerivedTable, DerivedValues, LoadReport, load_module_from_bytes, module_to_bytes,
@@ -173,8 +176,8 @@ struct PatchSide {
 
 fn gather_patches(
     partition: &NodePartition,
+    patches: &PatchSet,
     node_indices: &[usize],
-    points_f: &[[f32; 3]],
     feats_f: Tensor<2>,
 ) -> PatchSide {
     let k = partition.point_limit;
@@ -184,14 +187,12 @@ fn gather_patches(
     let mut points = Vec::with_capacity(node_indices.len() * k);
     let mut valid = Vec::with_capacity(node_indices.len() * k);
     for &node in node_indices {
-        for slot in 0..k {
-            let index = partition.node_knn_indices[node * k + slot];
-            indices.push(index);
-            // The sentinel index n is the padded zero point / zero feature.
-            points.push(points_f.get(index).copied().unwrap_or([0.0; 3]));
-            valid.push(partition.node_knn_valid[node * k + slot]);
-        }
+        let slots = node * k..(node + 1) * k;
+        indices.extend_from_slice(&partition.node_knn_indices[slots.clone()]);
+        points.extend_from_slice(&patches.knn_points[slots.clone()]);
+        valid.extend_from_slice(&patches.knn_valid[slots]);
     }
+    // The sentinel index n is the padded zero feature.
     let padded = Tensor::cat(vec![feats_f, Tensor::zeros([1, c], &device)], 0);
     let feats = padded
         .select(0, int_tensor(&indices, &device))
@@ -203,6 +204,80 @@ fn gather_patches(
         feats,
     }
 }
+
+/// What the network computes before matching: steps 2-5 of the pipeline for one pair.
+struct Encoded {
+    backbone: BackboneOutput,
+    transformer: TransformerOutput,
+    /// L2-normalised superpoint features, `(N, d)` and `(M, d)`.
+    ref_feats_c: Tensor<2>,
+    src_feats_c: Tensor<2>,
+    /// Fine (stage-1) features, `(N_f, C_f)` and `(M_f, C_f)`.
+    ref_feats_f: Tensor<2>,
+    src_feats_f: Tensor<2>,
+    ref_partition: NodePartition,
+    src_partition: NodePartition,
+    ref_patches: PatchSet,
+    src_patches: PatchSet,
+}
+
+/// The patch pairs of some superpoint pairs and their OT log assignment with the dustbin.
+struct PatchAssignment {
+    patches: PatchPairs,
+    /// `(P, K + 1, K + 1)`.
+    log_assignment: Tensor<3>,
+}
+
+impl PatchAssignment {
+    /// The log assignment without the dustbin, row-major `[P, K, K]` on the host.
+    fn host_scores(&self) -> Result<Vec<f32>, ModelError> {
+        let k = self.patches.num_points;
+        self.log_assignment
+            .clone()
+            .slice([0..self.patches.num_pairs(), 0..k, 0..k])
+            .into_data()
+            .convert::<f32>()
+            .try_into_vec::<f32>()
+            .map_err(|error| ModelError::InvalidInput(format!("OT output: {error:?}")))
+    }
+}
+
+/// What [`Se3et::forward_train`] returns.
+#[derive(Debug, Clone)]
+pub struct TrainOutput {
+    /// The total loss `w_c·L_c + w_f·L_f`, shape `[1]`, on the model's device; differentiable
+    /// on an autodiff device.
+    pub loss: Tensor<1>,
+    /// The coarse (circle) loss `L_c`.
+    pub coarse_loss: f64,
+    /// The fine (point-matching) loss `L_f`; 0 when no GT pair passes the overlap threshold.
+    pub fine_loss: f64,
+    /// Cheap training metrics.
+    pub metrics: TrainMetrics,
+}
+
+/// Per-pair training metrics (reference §7, official `Evaluator`), computed without gradients.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct TrainMetrics {
+    /// GT superpoint pairs (overlap > 0).
+    pub num_gt_node_pairs: usize,
+    /// GT pairs with overlap > `coarse_matching.overlap_threshold` (training target candidates).
+    pub num_positive_pairs: usize,
+    /// Patch pairs the fine loss used (at most `coarse_matching.num_targets`).
+    pub num_target_pairs: usize,
+    /// Patch inlier ratio: the share of the test-time superpoint matches (on this pair's
+    /// features) that are GT pairs; 0 without matches.
+    pub pir: f64,
+    /// Inlier ratio: the share of the fine matches (mutual top-k of the OT scores of the target
+    /// patch pairs, as LGR selects them) within [`INLIER_RADIUS`] under the GT transform; 0
+    /// without matches.
+    pub ir: f64,
+    /// Number of those fine matches.
+    pub num_fine_matches: usize,
+}
+
+/// The inlier radius of [`TrainMetrics::ir`] (official `eval.acceptance_radius`, 3DMatch), metres.
+pub const INLIER_RADIUS: f64 = 0.1;
 
 impl Se3et {
     /// Builds the network with random weights (seed the device RNG for reproducibility).
@@ -372,15 +447,77 @@ impl Se3et {
             }
             Se3etInput::Pyramid(pyramid) => *pyramid,
         };
-        if pyramid.input.num_stages() != config.backbone.num_stages {
+        timings_ms.insert("pyramid".to_string(), elapsed_ms(start));
+
+        // 2-5. Backbone, transformer, patches.
+        let encoded = self.encode(&pyramid, keep_stages, &mut timings_ms)?;
+
+        // 6. Superpoint matching: dual-normalised top-N pairs (paper §IV-C, ref §5 step 2).
+        let start = Instant::now();
+        let coarse = superpoint_matching(
+            &encoded.ref_feats_c,
+            &encoded.src_feats_c,
+            &encoded.ref_partition.node_valid,
+            &encoded.src_partition.node_valid,
+            &config.coarse_matching,
+        )?;
+        if coarse.is_empty() {
+            return Err(ModelError::Pose(
+                "superpoint matching selected no pair (no non-empty patch in a cloud)".into(),
+            ));
+        }
+
+        // 7-8. Patch scores and optimal transport.
+        let assignment = self.assign_patches(&encoded, &coarse.ref_indices, &coarse.src_indices);
+        let log_scores = assignment.host_scores()?;
+        *timings_ms.entry("matching".to_string()).or_default() += elapsed_ms(start);
+
+        // 9. Fine matching (mutual top-k) and LGR, or RANSAC on the top-N (ref §5 steps 5-6).
+        let start = Instant::now();
+        let correspondences =
+            fine_matching_and_lgr(&assignment.patches, &log_scores, &config.fine_matching)?;
+        let ref_from_src = match config.pose.estimator {
+            PoseEstimator::Lgr => correspondences.ref_from_src,
+            PoseEstimator::Ransac => crate::matching::ransac::ransac_on_top_correspondences(
+                &correspondences,
+                &config.pose,
+            )?,
+        };
+        timings_ms.insert("pose".to_string(), elapsed_ms(start));
+        timings_ms.insert("total".to_string(), elapsed_ms(total));
+        tracing::debug!(?timings_ms, "se3et forward");
+
+        Ok(Se3etOutput {
+            ref_from_src,
+            correspondences,
+            coarse,
+            estimator: config.pose.estimator,
+            ref_feats_c: encoded.ref_feats_c,
+            src_feats_c: encoded.src_feats_c,
+            matching_scores: assignment.log_assignment,
+            backbone: encoded.backbone,
+            transformer: encoded.transformer,
+            lengths: pyramid.lengths,
+            timings_ms,
+        })
+    }
+
+    /// Steps 2-5: backbone, transformer and the point-to-node partition of both clouds, with
+    /// their times in `timings_ms` (`backbone`, `transformer`; the partition counts as
+    /// `matching`).
+    fn encode(
+        &self,
+        pyramid: &StackedPyramid,
+        keep_stages: bool,
+        timings_ms: &mut BTreeMap<String, f64>,
+    ) -> Result<Encoded, ModelError> {
+        if pyramid.input.num_stages() != self.config.backbone.num_stages {
             return Err(ModelError::InvalidInput(format!(
                 "the pyramid has {} stages, the model {}",
                 pyramid.input.num_stages(),
-                config.backbone.num_stages
+                self.config.backbone.num_stages
             )));
         }
-        timings_ms.insert("pyramid".to_string(), elapsed_ms(start));
-
         // 2. E2PN backbone: equivariant coarse and invariant fine features (paper §IV-A, ref §3).
         let start = Instant::now();
         let mut backbone = self.backbone.forward(&pyramid.input)?;
@@ -409,9 +546,10 @@ impl Se3et {
 
         // 4. Geometric transformer on the equivariant superpoint features (paper §IV-B, ref §4).
         let start = Instant::now();
+        let device = backbone.feats_c.device();
         let transformer = self.transformer.forward(TransformerInput {
-            ref_points: points_tensor(ref_points_c, device),
-            src_points: points_tensor(src_points_c, device),
+            ref_points: points_tensor(ref_points_c, &device),
+            src_points: points_tensor(src_points_c, &device),
             ref_feats: backbone.feats_c.clone().slice([
                 0..num_ref_c,
                 0..num_anchors,
@@ -429,92 +567,195 @@ impl Se3et {
 
         // 5. Patches: each fine point joins its nearest superpoint (ref §2.2).
         let start = Instant::now();
-        let k = config.model.num_points_in_patch;
+        let k = self.config.model.num_points_in_patch;
         let ref_partition = point_to_node_partition(ref_points_f, ref_points_c, k)?;
         let src_partition = point_to_node_partition(src_points_f, src_points_c, k)?;
-
-        // 6. Superpoint matching: dual-normalised top-N pairs (paper §IV-C, ref §5 step 2).
-        let coarse = superpoint_matching(
-            &ref_feats_c,
-            &src_feats_c,
-            &ref_partition.node_valid,
-            &src_partition.node_valid,
-            &config.coarse_matching,
-        )?;
-        if coarse.is_empty() {
-            return Err(ModelError::Pose(
-                "superpoint matching selected no pair (no non-empty patch in a cloud)".into(),
-            ));
-        }
-
-        // 7. Patch features and scores / √C_f (ref §5 step 3).
-        let ref_side = gather_patches(
-            &ref_partition,
-            &coarse.ref_indices,
-            ref_points_f,
+        let ref_patches = PatchSet::from_partition(ref_points_c, ref_points_f, &ref_partition)?;
+        let src_patches = PatchSet::from_partition(src_points_c, src_points_f, &src_partition)?;
+        timings_ms.insert("matching".to_string(), elapsed_ms(start));
+        Ok(Encoded {
+            ref_patches,
+            src_patches,
+            backbone,
+            transformer,
+            ref_feats_c,
+            src_feats_c,
             ref_feats_f,
+            src_feats_f,
+            ref_partition,
+            src_partition,
+        })
+    }
+
+    /// Steps 7-8 for the superpoint pairs `(ref_nodes[p], src_nodes[p])`: patch features,
+    /// scores / √C_f (ref §5 step 3) and the learnable log-domain OT with a dustbin (step 4).
+    fn assign_patches(
+        &self,
+        encoded: &Encoded,
+        ref_nodes: &[usize],
+        src_nodes: &[usize],
+    ) -> PatchAssignment {
+        let ref_side = gather_patches(
+            &encoded.ref_partition,
+            &encoded.ref_patches,
+            ref_nodes,
+            encoded.ref_feats_f.clone(),
         );
         let src_side = gather_patches(
-            &src_partition,
-            &coarse.src_indices,
-            src_points_f,
-            src_feats_f,
+            &encoded.src_partition,
+            &encoded.src_patches,
+            src_nodes,
+            encoded.src_feats_f.clone(),
         );
-        let num_pairs = coarse.len();
+        let [num_pairs, k, fine_dim] = ref_side.feats.dims();
+        let device = ref_side.feats.device();
         let scores = ref_side
             .feats
             .matmul(src_side.feats.swap_dims(1, 2))
             .div_scalar((fine_dim as f64).sqrt());
-
-        // 8. Learnable log-domain optimal transport with a dustbin (ref §5 step 4).
         let mask = |valid: &[bool]| -> Tensor<2, Bool> {
-            Tensor::from_data(TensorData::new(valid.to_vec(), [num_pairs, k]), device)
+            Tensor::from_data(TensorData::new(valid.to_vec(), [num_pairs, k]), &device)
         };
-        let matching_scores =
+        let log_assignment =
             self.optimal_transport
                 .forward(scores, mask(&ref_side.valid), mask(&src_side.valid));
-        let log_scores = matching_scores
-            .clone()
-            .slice([0..num_pairs, 0..k, 0..k])
-            .into_data()
-            .convert::<f32>()
-            .try_into_vec::<f32>()
-            .map_err(|error| ModelError::InvalidInput(format!("OT output: {error:?}")))?;
-        timings_ms.insert("matching".to_string(), elapsed_ms(start));
+        PatchAssignment {
+            patches: PatchPairs {
+                num_points: k,
+                ref_points: ref_side.points,
+                src_points: src_side.points,
+                ref_valid: ref_side.valid,
+                src_valid: src_side.valid,
+            },
+            log_assignment,
+        }
+    }
 
-        // 9. Fine matching (mutual top-k) and LGR, or RANSAC on the top-N (ref §5 steps 5-6).
-        let start = Instant::now();
-        let patches = PatchPairs {
-            num_points: k,
-            ref_points: ref_side.points,
-            src_points: src_side.points,
-            ref_valid: ref_side.valid,
-            src_valid: src_side.valid,
-        };
-        let correspondences = fine_matching_and_lgr(&patches, &log_scores, &config.fine_matching)?;
-        let ref_from_src = match config.pose.estimator {
-            PoseEstimator::Lgr => correspondences.ref_from_src,
-            PoseEstimator::Ransac => crate::matching::ransac::ransac_on_top_correspondences(
-                &correspondences,
-                &config.pose,
-            )?,
-        };
-        timings_ms.insert("pose".to_string(), elapsed_ms(start));
-        timings_ms.insert("total".to_string(), elapsed_ms(total));
-        tracing::debug!(?timings_ms, "se3et forward");
-
-        Ok(Se3etOutput {
+    /// One training forward (reference §5 step 1 and the training branch of step 2, §6):
+    /// backbone and transformer; the GT superpoint correspondences from `ref_from_src`
+    /// (`p_ref = ref_from_src · p_src`) within `model.ground_truth_matching_radius`; the coarse
+    /// loss over all superpoint pairs; the training target (at most
+    /// `coarse_matching.num_targets` GT pairs with overlap > `coarse_matching.overlap_threshold`,
+    /// drawn by an RNG seeded with `seed`) in place of superpoint matching; patches and OT on
+    /// those pairs; the fine loss. Gradients flow when the module is on an autodiff device.
+    ///
+    /// # Errors
+    /// [`ModelError::InvalidInput`] for a pyramid that does not fit the model.
+    pub fn forward_train(
+        &self,
+        pyramid: &StackedPyramid,
+        ref_from_src: &Isometry3<f64>,
+        seed: u64,
+    ) -> Result<TrainOutput, ModelError> {
+        let config = &self.config;
+        let encoded = self.encode(pyramid, false, &mut BTreeMap::new())?;
+        let gt = node_correspondences(
+            &encoded.ref_patches,
+            &encoded.src_patches,
             ref_from_src,
-            correspondences,
-            coarse,
-            estimator: config.pose.estimator,
-            ref_feats_c,
-            src_feats_c,
-            matching_scores,
-            backbone,
-            transformer,
-            lengths: pyramid.lengths,
-            timings_ms,
+            config.model.ground_truth_matching_radius,
+        )?;
+        let coarse_loss = coarse_matching_loss(
+            encoded.ref_feats_c.clone(),
+            encoded.src_feats_c.clone(),
+            &gt,
+            &config.loss,
+        )?;
+        let targets = training_targets(&gt, &config.coarse_matching, seed);
+        let mut metrics = TrainMetrics {
+            num_gt_node_pairs: gt.len(),
+            num_positive_pairs: gt
+                .overlaps
+                .iter()
+                .filter(|&&o| o > config.coarse_matching.overlap_threshold)
+                .count(),
+            num_target_pairs: targets.len(),
+            pir: self.patch_inlier_ratio(&encoded, &gt)?,
+            ..TrainMetrics::default()
+        };
+        let fine_loss = if targets.is_empty() {
+            Tensor::zeros([1], &coarse_loss.device())
+        } else {
+            let assignment =
+                self.assign_patches(&encoded, &targets.ref_indices, &targets.src_indices);
+            let fine_loss = fine_matching_loss(
+                assignment.log_assignment.clone(),
+                &assignment.patches,
+                ref_from_src,
+                &config.loss,
+            )?;
+            let log_scores = assignment.host_scores()?;
+            match fine_matching_and_lgr(&assignment.patches, &log_scores, &config.fine_matching) {
+                Ok(matches) => {
+                    metrics.num_fine_matches = matches.scores.len();
+                    metrics.ir = inlier_ratio(&matches, ref_from_src);
+                }
+                // No mutual top-k match above the confidence threshold: IR stays 0.
+                Err(ModelError::Pose(_)) => {}
+                Err(error) => return Err(error),
+            }
+            fine_loss
+        };
+        let scalar = |x: &Tensor<1>| -> Result<f64, ModelError> {
+            x.to_data()
+                .convert::<f64>()
+                .try_into_vec::<f64>()
+                .map(|v| v[0])
+                .map_err(|error| ModelError::InvalidInput(format!("loss value: {error:?}")))
+        };
+        Ok(TrainOutput {
+            coarse_loss: scalar(&coarse_loss)?,
+            fine_loss: scalar(&fine_loss)?,
+            loss: coarse_loss.mul_scalar(config.loss.weight_coarse_loss)
+                + fine_loss.mul_scalar(config.loss.weight_fine_loss),
+            metrics,
         })
     }
+
+    /// The share of the test-time superpoint matches on `encoded`'s features that are GT pairs.
+    fn patch_inlier_ratio(
+        &self,
+        encoded: &Encoded,
+        gt: &NodeCorrespondences,
+    ) -> Result<f64, ModelError> {
+        let coarse = superpoint_matching(
+            &encoded.ref_feats_c.clone().detach(),
+            &encoded.src_feats_c.clone().detach(),
+            &encoded.ref_partition.node_valid,
+            &encoded.src_partition.node_valid,
+            &self.config.coarse_matching,
+        )?;
+        if coarse.is_empty() {
+            return Ok(0.0);
+        }
+        let gt_pairs: BTreeSet<(usize, usize)> = gt
+            .ref_indices
+            .iter()
+            .copied()
+            .zip(gt.src_indices.iter().copied())
+            .collect();
+        let hits = coarse
+            .ref_indices
+            .iter()
+            .zip(&coarse.src_indices)
+            .filter(|&(&i, &j)| gt_pairs.contains(&(i, j)))
+            .count();
+        Ok(hits as f64 / coarse.len() as f64)
+    }
+}
+
+/// The share of `matches` whose src point lies within [`INLIER_RADIUS`] of its ref point under
+/// `ref_from_src`.
+fn inlier_ratio(matches: &FineMatches, ref_from_src: &Isometry3<f64>) -> f64 {
+    let inliers = matches
+        .ref_points
+        .iter()
+        .zip(&matches.src_points)
+        .filter(|(r, s)| {
+            let aligned = transform_point(ref_from_src, s);
+            let residual2: f64 = (0..3).map(|d| (f64::from(r[d]) - aligned[d]).powi(2)).sum();
+            residual2 < INLIER_RADIUS * INLIER_RADIUS
+        })
+        .count();
+    inliers as f64 / matches.scores.len().max(1) as f64
 }

@@ -52,7 +52,7 @@ pub struct LearnableLogOptimalTransport {
 }
 
 /// `log Σ_dim exp(x)`, with the max subtracted (detached) for stability.
-fn logsumexp<const D: usize>(x: Tensor<D>, dim: usize) -> Tensor<D> {
+pub(crate) fn logsumexp<const D: usize>(x: Tensor<D>, dim: usize) -> Tensor<D> {
     let max = x.clone().detach().max_dim(dim);
     (x - max.clone()).exp().sum_dim(dim).log() + max
 }
