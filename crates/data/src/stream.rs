@@ -249,6 +249,36 @@ impl PairStream {
         self.epoch
     }
 
+    /// Pairs served per epoch.
+    pub fn pairs_per_epoch(&self) -> usize {
+        self.order.len()
+    }
+
+    /// Moves the stream so that the next pair is the one `index` calls of `next` from the start
+    /// would reach (epoch `index / pairs_per_epoch`), with the same point limit and augmentation:
+    /// every draw is addressed by (seed, epoch, position), so nothing is replayed. Re-plans the
+    /// epoch only when it changes. The `epochs` limit still ends the stream after a seek past it.
+    ///
+    /// # Errors
+    /// [`DataError::InvalidConfig`] if an epoch holds no pairs; generator errors of a re-plan.
+    pub fn seek(&mut self, index: usize) -> Result<()> {
+        let per_epoch = self.order.len();
+        if per_epoch == 0 {
+            return Err(DataError::InvalidConfig {
+                name: "source",
+                value: format!("{:?}", self.source),
+                reason: "holds no pairs to seek in",
+            });
+        }
+        let epoch = index / per_epoch;
+        if epoch != self.epoch {
+            self.epoch = epoch;
+            self.plan_epoch()?;
+        }
+        self.position = index % per_epoch;
+        Ok(())
+    }
+
     fn shuffled(&self, n: usize, stream: u64) -> Vec<usize> {
         let mut order: Vec<usize> = (0..n).collect();
         if self.config.shuffle {
@@ -349,6 +379,9 @@ impl Iterator for PairStream {
             if self.order.is_empty() {
                 return None;
             }
+        } else if self.config.epochs.is_some_and(|n| self.epoch >= n) {
+            // Only after a seek past the last epoch.
+            return None;
         }
         let key = self.order[self.position];
         let mut rng = sub_rng(
@@ -453,6 +486,34 @@ mod tests {
             assert!(measured > 0.05, "{}: {measured}", aug.label);
             assert!(measured > unaligned);
         }
+    }
+
+    #[test]
+    fn seek_serves_the_pair_sequential_iteration_reaches() {
+        let config = StreamConfig {
+            epochs: Some(3),
+            point_limit: Some(500),
+            augmentation: Augmentation::ThreeDMatch(ThreeDMatchAugmentation::default()),
+            ..StreamConfig::default()
+        };
+        let sequential: Vec<TrainingPair> = PairStream::new(small_source(), config.clone())
+            .unwrap()
+            .map(Result::unwrap)
+            .collect();
+        let mut stream = PairStream::new(small_source(), config).unwrap();
+        let per_epoch = stream.pairs_per_epoch();
+        assert_eq!(sequential.len(), 3 * per_epoch);
+        // Forwards across epochs, then back into epoch 0.
+        for index in [per_epoch + 1, 2 * per_epoch, 1, 3 * per_epoch - 1, 0] {
+            stream.seek(index).unwrap();
+            assert_eq!(
+                stream.next().unwrap().unwrap(),
+                sequential[index],
+                "index {index}"
+            );
+        }
+        stream.seek(3 * per_epoch).unwrap();
+        assert!(stream.next().is_none());
     }
 
     #[test]
