@@ -35,6 +35,8 @@ enum Command {
     Synth(commands::synth::Args),
     /// Measure the network's equivariance under the 24 octahedral rotations.
     Equivariance(commands::equivariance::Args),
+    /// Train SE3ET from a training config, or resume a run.
+    Train(commands::train::Args),
 }
 
 fn main() -> std::process::ExitCode {
@@ -55,6 +57,7 @@ fn main() -> std::process::ExitCode {
         Command::Eval(args) => commands::eval::run(args),
         Command::Synth(args) => commands::synth::run(args),
         Command::Equivariance(args) => commands::equivariance::run(args),
+        Command::Train(args) => commands::train::run(args),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

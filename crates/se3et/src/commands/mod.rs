@@ -7,3 +7,4 @@ pub mod eval;
 pub mod info;
 pub mod register;
 pub mod synth;
+pub mod train;

@@ -1,0 +1,178 @@
+//! `se3et train`: trains SE3ET from a training config into a run directory, or resumes one
+//! (see `se3et_train`). Ctrl-C or SIGTERM finishes the current step, writes a checkpoint and
+//! exits cleanly.
+
+use std::path::PathBuf;
+
+/// Arguments of `se3et train`.
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// Training config (`configs/train/*.toml`).
+    #[arg(long, required_unless_present = "resume", conflicts_with = "resume")]
+    pub config: Option<PathBuf>,
+    /// Run directory of a fresh run (must be empty or absent).
+    #[arg(long, required_unless_present = "resume", conflicts_with = "resume")]
+    pub out: Option<PathBuf>,
+    /// Continue the run in this directory from its last checkpoint to its budget.
+    #[arg(long)]
+    pub resume: Option<PathBuf>,
+    /// The run's step budget (overrides `steps`; the schedule spans it).
+    #[arg(long, conflicts_with = "resume")]
+    pub steps: Option<usize>,
+    /// End after this step with a checkpoint, exactly as an interruption would.
+    #[arg(long)]
+    pub stop_at: Option<usize>,
+    /// Seed (overrides `seed`).
+    #[arg(long, conflicts_with = "resume")]
+    pub seed: Option<u64>,
+    /// Also validate on these real pairs (CSV as `se3et eval --pairs` reads).
+    #[arg(long, requires = "val_fragments", conflicts_with = "resume")]
+    pub val_pairs: Option<PathBuf>,
+    /// Fragments root of `--val-pairs` (as `se3et eval --fragments`).
+    #[arg(long, requires = "val_pairs", conflicts_with = "resume")]
+    pub val_fragments: Option<PathBuf>,
+}
+
+#[cfg(feature = "network")]
+mod imp {
+    use std::io::Write as _;
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::time::Duration;
+
+    use anyhow::Context as _;
+    use indicatif::{ProgressBar, ProgressStyle};
+    use se3et_train::config::RealPairsConfig;
+    use se3et_train::log::{StepRecord, ValidationRecord};
+    use se3et_train::{RunOutcome, TrainConfig, TrainObserver, Trainer};
+
+    use super::Args;
+
+    /// Draws the bar: loss (running mean), steps/s and ETA; validations print above it.
+    struct Bar {
+        bar: ProgressBar,
+        mean_loss: Option<f64>,
+    }
+
+    impl TrainObserver for Bar {
+        fn on_start(&mut self, start_step: usize, total_steps: usize) {
+            self.bar.set_length(total_steps as u64);
+            self.bar.set_position(start_step as u64);
+            self.bar.reset_eta();
+        }
+
+        fn on_step(&mut self, r: &StepRecord) {
+            let mean = self
+                .mean_loss
+                .map_or(r.loss, |m| 0.95 * m + 0.05 * r.loss);
+            self.mean_loss = Some(mean);
+            self.bar.set_message(format!(
+                "loss {:.3} (mean {mean:.3})  lr {:.2e}  |g| {:.2e}  {:.1} s/step",
+                r.loss,
+                r.lr,
+                r.grad_norm,
+                r.timings.total_ms / 1e3
+            ));
+            self.bar.set_position(r.step as u64);
+        }
+
+        fn on_validation(&mut self, r: &ValidationRecord) {
+            let m = &r.metrics;
+            self.bar.println(format!(
+                "step {} validation ({}, {} pairs): loss {:.3}  PIR {:.3}  IR {:.3}  FMR {:.3}  RR {:.3}  RRE {}  RTE {}",
+                r.step,
+                r.set,
+                m.num_pairs,
+                m.loss,
+                m.pir,
+                m.ir,
+                m.fmr,
+                m.rr,
+                m.rre_deg.map_or("-".into(), |v| format!("{v:.2} deg")),
+                m.rte_m.map_or("-".into(), |v| format!("{v:.3} m")),
+            ));
+        }
+    }
+
+    pub fn run(args: Args) -> anyhow::Result<()> {
+        let stop = Arc::new(AtomicBool::new(false));
+        let flag = Arc::clone(&stop);
+        ctrlc::set_handler(move || flag.store(true, Ordering::SeqCst))
+            .context("installing the Ctrl-C / SIGTERM handler")?;
+
+        let (mut trainer, run_dir) = match (&args.resume, &args.config, &args.out) {
+            (Some(dir), _, _) => (
+                Trainer::resume(dir).with_context(|| format!("resuming {}", dir.display()))?,
+                dir.clone(),
+            ),
+            (None, Some(config_path), Some(out)) => {
+                let mut config = TrainConfig::from_file(config_path)?;
+                if let Some(steps) = args.steps {
+                    config.steps = steps;
+                }
+                if let Some(seed) = args.seed {
+                    config.seed = seed;
+                }
+                if let (Some(pairs), Some(fragments)) = (&args.val_pairs, &args.val_fragments) {
+                    config.validation.real = Some(RealPairsConfig {
+                        pairs: std::path::absolute(pairs)?,
+                        fragments: std::path::absolute(fragments)?,
+                        point_limit: None,
+                    });
+                }
+                eprintln!("calibrating neighbour limits and preparing {}", out.display());
+                (
+                    Trainer::create(config, out)
+                        .with_context(|| format!("starting a run in {}", out.display()))?,
+                    out.clone(),
+                )
+            }
+            _ => anyhow::bail!("give --config and --out, or --resume"),
+        };
+        let bar = ProgressBar::new(trainer.config().steps as u64);
+        bar.set_style(
+            ProgressStyle::with_template(
+                "{bar:30} {pos}/{len} steps  {per_sec}  eta {eta}  {msg}",
+            )
+            .context("progress template")?,
+        );
+        bar.enable_steady_tick(Duration::from_millis(500));
+        let mut observer = Bar {
+            bar,
+            mean_loss: None,
+        };
+        let outcome = trainer.run(args.stop_at, &stop, &mut observer);
+        observer.bar.finish_and_clear();
+        let outcome = outcome?;
+        let mut stdout = std::io::stdout().lock();
+        match outcome {
+            RunOutcome::Finished { step } => writeln!(
+                stdout,
+                "finished {step} steps; weights {}",
+                run_dir.join("model.safetensors").display()
+            )?,
+            RunOutcome::Stopped { step } => writeln!(
+                stdout,
+                "stopped after step {step} with a checkpoint; continue with: se3et train --resume {}",
+                run_dir.display()
+            )?,
+        }
+        Ok(())
+    }
+}
+
+/// Runs `se3et train`.
+///
+/// # Errors
+/// A bad config, a non-empty run directory without `--resume`, a bad checkpoint, a failing step.
+pub fn run(args: Args) -> anyhow::Result<()> {
+    #[cfg(feature = "network")]
+    {
+        imp::run(args)
+    }
+    #[cfg(not(feature = "network"))]
+    {
+        let _ = args;
+        anyhow::bail!("`se3et train` needs the `network` feature")
+    }
+}

@@ -1,0 +1,162 @@
+//! Checkpoints and resume: a run stopped at N and resumed ends bit-identical to the same run done
+//! in one go; bad checkpoints are typed errors naming the file, never a silent fresh start.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
+
+use se3et_data::stream::PairSource;
+use se3et_train::checkpoint::{
+    MODEL_RECORD_FILE, OPTIMIZER_RECORD_FILE, STATE_FILE, TRAIN_CONFIG_FILE, WEIGHTS_FILE,
+};
+use se3et_train::log::LogRecord;
+use se3et_train::{Quiet, RunOutcome, TrainConfig, TrainError, Trainer};
+
+fn workspace() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+/// The shipped smoke-test config, shrunk: 2 rooms, 600-800 points, no validation set.
+fn small_config(steps: usize) -> TrainConfig {
+    let mut config =
+        TrainConfig::from_file(&workspace().join("configs/train/tiny_synth.toml")).unwrap();
+    config.steps = steps;
+    config.data.point_limit = Some([600, 800]);
+    if let PairSource::SyntheticIndoor { num_scenes, .. } = &mut config.data.source {
+        *num_scenes = 2;
+    }
+    config.calibration.sample_threshold = 300;
+    config.validation.num_pairs = 0;
+    config.checkpoint.every = 0;
+    config.optimizer.grad_clip_norm = Some(1.0);
+    config
+}
+
+fn losses(trainer: &Trainer) -> Vec<(usize, f64)> {
+    trainer
+        .log()
+        .records
+        .iter()
+        .filter_map(|r| match r {
+            LogRecord::Step(s) => Some((s.step, s.loss)),
+            LogRecord::Validation(_) => None,
+        })
+        .collect()
+}
+
+#[test]
+fn a_run_stopped_and_resumed_ends_with_the_weights_of_an_uninterrupted_run() {
+    let (n, never) = (2, AtomicBool::new(false));
+    let straight = tempfile::tempdir().unwrap();
+    let mut a = Trainer::create(small_config(2 * n), straight.path()).unwrap();
+    assert_eq!(
+        a.run(None, &never, &mut Quiet).unwrap(),
+        RunOutcome::Finished { step: 2 * n }
+    );
+
+    let split = tempfile::tempdir().unwrap();
+    let mut b = Trainer::create(small_config(2 * n), split.path()).unwrap();
+    assert_eq!(
+        b.run(Some(n), &never, &mut Quiet).unwrap(),
+        RunOutcome::Stopped { step: n }
+    );
+    drop(b);
+    let mut b = Trainer::resume(split.path()).unwrap();
+    assert_eq!(b.step(), n);
+    assert_eq!(
+        b.run(None, &never, &mut Quiet).unwrap(),
+        RunOutcome::Finished { step: 2 * n }
+    );
+
+    let weights = |dir: &Path| std::fs::read(dir.join(WEIGHTS_FILE)).unwrap();
+    assert_eq!(losses(&a), losses(&b));
+    assert_eq!(losses(&a).len(), 2 * n);
+    let first = weights(straight.path());
+    assert!(
+        first == weights(split.path()),
+        "resumed weights differ from the uninterrupted run's"
+    );
+    // The weights moved: a resume that silently restarted from step 0 would not pass.
+    let fresh = tempfile::tempdir().unwrap();
+    Trainer::create(small_config(2 * n), fresh.path()).unwrap();
+    assert!(first != weights(fresh.path()));
+    // And they load as official-key weights with the run's model config.
+    let model_config =
+        se3et_model::config::Se3etConfig::from_file(&straight.path().join("model.toml")).unwrap();
+    se3et_model::se3et::Se3et::load(
+        &model_config,
+        &straight.path().join(WEIGHTS_FILE),
+        &burn::tensor::Device::flex(),
+    )
+    .unwrap();
+}
+
+#[test]
+fn bad_checkpoints_and_run_directories_are_typed_errors_naming_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    Trainer::create(small_config(3), &run).unwrap();
+
+    let err = Trainer::create(small_config(3), &run).err().unwrap();
+    assert!(matches!(err, TrainError::RunDirNotEmpty { .. }), "{err}");
+
+    let empty = dir.path().join("empty");
+    std::fs::create_dir(&empty).unwrap();
+    let err = Trainer::resume(&empty).err().unwrap();
+    assert!(
+        matches!(&err, TrainError::NoCheckpoint { path } if path.ends_with(STATE_FILE)),
+        "{err}"
+    );
+
+    let copy = |name: &str| {
+        let to = dir.path().join(name);
+        std::fs::create_dir_all(to.join("checkpoint")).unwrap();
+        for file in [
+            TRAIN_CONFIG_FILE,
+            "model.toml",
+            WEIGHTS_FILE,
+            MODEL_RECORD_FILE,
+            OPTIMIZER_RECORD_FILE,
+            STATE_FILE,
+        ] {
+            std::fs::copy(run.join(file), to.join(file)).unwrap();
+        }
+        to
+    };
+    Trainer::resume(&copy("intact")).unwrap();
+
+    for file in [MODEL_RECORD_FILE, OPTIMIZER_RECORD_FILE] {
+        let truncated = copy("truncated");
+        let path = truncated.join(file);
+        let bytes = std::fs::read(&path).unwrap();
+        std::fs::write(&path, &bytes[..bytes.len() / 2]).unwrap();
+        let err = Trainer::resume(&truncated).err().unwrap();
+        assert!(
+            matches!(&err, TrainError::CorruptCheckpoint { path: p, .. } if *p == path),
+            "{file}: {err}"
+        );
+        assert!(err.to_string().contains(file), "{err}");
+        std::fs::remove_dir_all(&truncated).unwrap();
+    }
+
+    let edited = copy("edited");
+    let path = edited.join(TRAIN_CONFIG_FILE);
+    let text = std::fs::read_to_string(&path).unwrap();
+    std::fs::write(&path, text.replace("steps = 3", "steps = 4")).unwrap();
+    let err = Trainer::resume(&edited).err().unwrap();
+    assert!(
+        matches!(&err, TrainError::ConfigMismatch { path: p, .. } if *p == path),
+        "{err}"
+    );
+
+    let foreign = copy("foreign");
+    let path = foreign.join(STATE_FILE);
+    std::fs::write(&path, r#"{"format": "some-other-trainer", "step": 7}"#).unwrap();
+    let err = Trainer::resume(&foreign).err().unwrap();
+    assert!(
+        matches!(&err, TrainError::ForeignCheckpoint { path: p, .. } if *p == path),
+        "{err}"
+    );
+    std::fs::write(&path, b"\x00\x01 not json").unwrap();
+    let err = Trainer::resume(&foreign).err().unwrap();
+    assert!(matches!(err, TrainError::ForeignCheckpoint { .. }), "{err}");
+}
