@@ -313,7 +313,7 @@ fn unknown_keys(json: &serde_json::Value, template: &serde_json::Value) -> Vec<S
 /// The options of one method, parsed from the JSON object the Python layer builds.
 #[derive(Debug, Clone)]
 enum MethodOptions {
-    Fpfh(FpfhPipelineConfig),
+    Fpfh(Box<FpfhPipelineConfig>),
     Se3et(NetworkOptions),
 }
 
@@ -331,7 +331,7 @@ impl MethodOptions {
                         template.as_object().map(|o| o.keys().collect::<Vec<_>>())
                     )));
                 }
-                Ok(Self::Fpfh(serde_json::from_value(json)?))
+                Ok(Self::Fpfh(Box::new(serde_json::from_value(json)?)))
             }
             "se3et" => {
                 let known = ["config", "weights", "random_init", "seed", "profile"];
@@ -396,7 +396,10 @@ impl MethodOptions {
     /// The same options with the random choices seeded by `seed`.
     fn with_seed(&self, seed: u64) -> Self {
         match self {
-            Self::Fpfh(c) => Self::Fpfh(FpfhPipelineConfig { seed, ..c.clone() }),
+            Self::Fpfh(c) => Self::Fpfh(Box::new(FpfhPipelineConfig {
+                seed,
+                ..(**c).clone()
+            })),
             Self::Se3et(o) => Self::Se3et(NetworkOptions { seed, ..o.clone() }),
         }
     }
@@ -442,7 +445,7 @@ fn register_with(
             src,
             &RegisterOptions {
                 method: Method::Fpfh,
-                fpfh: config.clone(),
+                fpfh: (**config).clone(),
             },
         )?),
         (MethodOptions::Se3et(o), Some(m)) => {

@@ -365,8 +365,8 @@ pub fn fine_matching_labels(
                 labels.push(base + i * k1 + k);
             }
         }
-        for j in 0..k {
-            if patches.src_valid[p * k + j] && !col_matched[j] {
+        for (j, &col) in col_matched.iter().enumerate() {
+            if patches.src_valid[p * k + j] && !col {
                 labels.push(base + k * k1 + j);
             }
         }

@@ -318,7 +318,11 @@ pub fn cloud_features(
     cloud: &PointCloud,
 ) -> anyhow::Result<CloudFeatures> {
     let config = model.config();
-    let points = network_input(&cloud.points, config.backbone.init_voxel_size as f32, "input")?;
+    let points = network_input(
+        &cloud.points,
+        config.backbone.init_voxel_size as f32,
+        "input",
+    )?;
     // The pyramid is built for a pair: the cloud is given as both, and its ref half kept.
     let pyramid = se3et_cloud::pyramid::build_pyramid(&points, &points, &config.pyramid_config())
         .context("building the neighbour pyramid")?;

@@ -8,3 +8,4 @@ pub mod info;
 pub mod register;
 pub mod report;
 pub mod synth;
+pub mod train;
