@@ -45,6 +45,16 @@ fn losses(trainer: &Trainer) -> Vec<(usize, f64)> {
 
 #[test]
 fn a_run_stopped_and_resumed_ends_with_the_weights_of_an_uninterrupted_run() {
+    // One worker thread: with several, some composed burn-flex ops do not give the same bits
+    // from run to run (an open defect, not a resume one), and this test compares bits.
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap()
+        .install(stopped_and_resumed);
+}
+
+fn stopped_and_resumed() {
     let (n, never) = (2, AtomicBool::new(false));
     let straight = tempfile::tempdir().unwrap();
     let mut a = Trainer::create(small_config(2 * n), straight.path()).unwrap();
