@@ -84,7 +84,7 @@ def register(ref: CloudLike, src: CloudLike, method: str = "fpfh", **options: An
     """Registers ``src`` onto ``ref``; the result's ``ref_from_src`` maps src points into the ref frame.
 
     ``method="fpfh"`` (default): the classical pipeline; ``options`` are fields of the Rust
-    ``FpfhPipelineConfig`` (``voxel_size_m``, ``seed``, ``icp_refine``, ``ransac={...}``, ...),
+    ``FpfhPipelineConfig`` (``voxel_size`` in metres or ``"auto"``, ``seed``, ``icp_refine``, ``ransac={...}``, ...),
     unknown ones raise ``ConfigError``.
 
     ``method="se3et"``: the network, loaded for this call (use ``Model`` to load it once);

@@ -57,11 +57,11 @@ def test_missing_and_malformed_files(tmp_path, cloud):
 
 def test_bad_options_raise_config_errors(cloud):
     with pytest.raises(se3et.ConfigError, match="unknown fpfh option"):
-        se3et.register(cloud, cloud, voxel_sise_m=0.05)
+        se3et.register(cloud, cloud, voxel_sise=0.05)
     with pytest.raises(se3et.ConfigError, match="unknown method"):
         se3et.register(cloud, cloud, method="icp")
     with pytest.raises(se3et.ConfigError):
-        se3et.register(cloud, cloud, voxel_size_m="big")
+        se3et.register(cloud, cloud, voxel_size="big")
     with pytest.raises(se3et.ConfigError, match="voxel mode"):
         se3et.voxel_downsample(cloud, 0.1, mode="median")
     with pytest.raises(se3et.InvalidInputError, match="voxel size"):

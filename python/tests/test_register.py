@@ -70,7 +70,7 @@ def test_options_reach_the_pipeline(demo):
     ref, src, _ = demo
     no_icp = se3et.register(ref, src, seed=0, icp_refine=False)
     assert "icp" not in no_icp.timings_ms
-    coarse = se3et.register(ref, src, seed=0, voxel_size_m=0.1)
+    coarse = se3et.register(ref, src, seed=0, voxel_size=0.1)
     assert coarse.num_correspondences < no_icp.num_correspondences
 
 
