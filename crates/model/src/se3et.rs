@@ -13,7 +13,7 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
 use std::time::Instant;
 
-use burn::module::Module;
+use burn::module::{Module, ModuleVisitor, Param};
 use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 use nalgebra::Isometry3;
 use se3et_cloud::pyramid::{Pyramid, build_pyramid};
@@ -279,14 +279,27 @@ pub struct TrainMetrics {
 /// The inlier radius of [`TrainMetrics::ir`] (official `eval.acceptance_radius`, 3DMatch), metres.
 pub const INLIER_RADIUS: f64 = 0.1;
 
+/// Materialises every lazily initialised float parameter (see [`Se3et::init`]).
+struct DrawParameters;
+
+impl ModuleVisitor for DrawParameters {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        // Dereferencing a lazy parameter runs its initialiser.
+        let _: &Tensor<D> = param;
+    }
+}
+
 impl Se3et {
     /// Builds the network with random weights (seed the device RNG for reproducibility).
     ///
     /// # Errors
     /// [`ModelError::Config`] if the config is invalid.
+    ///
+    /// Every parameter is drawn here, not lazily at its first use as burn would: a draw deferred
+    /// to the first forward pass would take whatever the shared device RNG holds by then.
     pub fn init(config: &Se3etConfig, device: &Device) -> Result<Self, ModelError> {
         config.validate()?;
-        Ok(Self {
+        let model = Self {
             backbone: config.backbone.init(device)?,
             transformer: config.geotransformer.init(device)?,
             optimal_transport: OptimalTransportConfig {
@@ -295,7 +308,9 @@ impl Se3et {
             }
             .init(device),
             config: config.clone(),
-        })
+        };
+        model.visit(&mut DrawParameters);
+        Ok(model)
     }
 
     /// The configuration the network was built from.

@@ -11,7 +11,7 @@
 //! the model recomputes them from its config, writes them on save so that the file has every
 //! official key, and on load checks the stored values against its own ([`DerivedTable`]).
 
-use std::collections::BTreeSet;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
 use burn::module::Module;
@@ -283,8 +283,45 @@ pub fn module_to_bytes<M: Module + ModuleSnapshot>(
         .iter()
         .map(|(key, value)| (key.to_string(), value.to_string()))
         .collect();
-    safetensors::serialize(views, Some(metadata))
-        .map_err(|error| serialise_error(error.to_string()))
+    let bytes = safetensors::serialize(views, Some(metadata))
+        .map_err(|error| serialise_error(error.to_string()))?;
+    canonical_header(bytes).map_err(serialise_error)
+}
+
+/// Rewrites a safetensors file's JSON header with its keys sorted, metadata included: safetensors
+/// writes the metadata from a `HashMap`, so the same weights would otherwise give other bytes
+/// from run to run. The data section and its offsets are unchanged.
+fn canonical_header(bytes: Vec<u8>) -> Result<Vec<u8>, String> {
+    const ALIGN: usize = 8;
+    let header_len = bytes
+        .get(..8)
+        .map(|b| u64::from_le_bytes(b.try_into().expect("8 bytes")) as usize)
+        .ok_or("no header length")?;
+    let header = bytes.get(8..8 + header_len).ok_or("truncated header")?;
+    let entries: BTreeMap<String, serde_json::Value> =
+        serde_json::from_slice(header).map_err(|e| format!("header: {e}"))?;
+    let sorted: BTreeMap<&str, serde_json::Value> = entries
+        .iter()
+        .map(|(key, value)| {
+            let value = match value.as_object() {
+                Some(object) if key == "__metadata__" => serde_json::to_value(
+                    object
+                        .iter()
+                        .collect::<BTreeMap<&String, &serde_json::Value>>(),
+                )
+                .map_err(|e| e.to_string())?,
+                _ => value.clone(),
+            };
+            Ok((key.as_str(), value))
+        })
+        .collect::<Result<_, String>>()?;
+    let mut text = serde_json::to_vec(&sorted).map_err(|e| e.to_string())?;
+    text.resize(text.len().div_ceil(ALIGN) * ALIGN, b' ');
+    let mut out = Vec::with_capacity(8 + text.len() + bytes.len() - 8 - header_len);
+    out.extend_from_slice(&(text.len() as u64).to_le_bytes());
+    out.extend_from_slice(&text);
+    out.extend_from_slice(&bytes[8 + header_len..]);
+    Ok(out)
 }
 
 /// Checks the derived tables stored in safetensors `bytes` against the recomputed `tables`

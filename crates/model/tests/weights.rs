@@ -337,3 +337,39 @@ fn forward_drops_the_per_stage_features_unless_asked_to_keep_them() {
         tensor_values(&kept.backbone.feats_c)
     );
 }
+
+/// safetensors keeps file metadata in a hash map; the same weights must still give the same bytes
+/// (checkpoints are compared bit for bit), so the header is written with its keys sorted.
+#[test]
+fn the_same_weights_serialise_to_the_same_bytes_with_a_sorted_header() {
+    let model = Se3et::init(&Se3etConfig::tiny(), &Device::flex()).unwrap();
+    let metadata = [("format", "pt"), ("model", "tiny"), ("a", "1"), ("z", "2")];
+    let first = module_to_bytes(&model, &model.derived_tables(), &metadata).unwrap();
+    for _ in 0..8 {
+        let again = module_to_bytes(&model, &model.derived_tables(), &metadata).unwrap();
+        assert!(again == first, "two serialisations of one model differ");
+    }
+    let header_len = u64::from_le_bytes(first[..8].try_into().unwrap()) as usize;
+    assert_eq!(header_len % 8, 0, "header not padded to 8 bytes");
+    let header = std::str::from_utf8(&first[8..8 + header_len]).unwrap();
+    let keys: Vec<usize> = ["\"a\"", "\"format\"", "\"model\"", "\"z\""]
+        .iter()
+        .map(|key| header.find(key).unwrap())
+        .collect();
+    assert!(keys.is_sorted(), "metadata keys not sorted: {header:.200}");
+    // Still a valid file whose tensors load back into a model.
+    let mut loaded = Se3et::init(&Se3etConfig::tiny(), &Device::flex()).unwrap();
+    se3et_model::weights::load_module_from_bytes(&mut loaded, first.clone(), "", Path::new("mem"))
+        .unwrap();
+    let reloaded = module_to_bytes(&loaded, &loaded.derived_tables(), &metadata).unwrap();
+    assert!(reloaded == first, "a reloaded model serialises differently");
+    let (_, metadata_read) = SafeTensors::read_metadata(&first).unwrap();
+    assert_eq!(
+        metadata_read
+            .metadata()
+            .as_ref()
+            .and_then(|m| m.get("z"))
+            .map(String::as_str),
+        Some("2")
+    );
+}

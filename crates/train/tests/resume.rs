@@ -2,7 +2,6 @@
 //! in one go; bad checkpoints are typed errors naming the file, never a silent fresh start.
 
 use std::path::{Path, PathBuf};
-use std::sync::Once;
 use std::sync::atomic::AtomicBool;
 
 use se3et_data::stream::PairSource;
@@ -44,68 +43,47 @@ fn losses(trainer: &Trainer) -> Vec<(usize, f64)> {
         .collect()
 }
 
-/// The issue asks for bit-identical weights; two identical runs do not give the same bits yet
-/// (an open defect, also seen without resume), so the resumed weights are compared within 1e-4
-/// relative. A resume that restarted Adam's moments or the schedule moves them by far more.
-fn assert_close_weights(a: &[u8], b: &[u8]) {
-    assert_eq!(a.len(), b.len(), "weight files differ in size");
-    let header = 8 + u64::from_le_bytes(a[..8].try_into().unwrap()) as usize;
-    assert_eq!(
-        a[..header],
-        b[..header],
-        "weight files differ in their header"
-    );
-    for (i, (x, y)) in a[header..].chunks(4).zip(b[header..].chunks(4)).enumerate() {
-        if x == y {
-            continue;
-        }
-        let f = |c: &[u8]| f32::from_le_bytes(c.try_into().unwrap());
-        let (x, y) = (f(x), f(y));
-        assert!(
-            (x - y).abs() <= 1e-4 * x.abs().max(y.abs()) + 1e-7,
-            "resumed weights differ from the uninterrupted run's at value {i}: {x} vs {y}"
-        );
-    }
-}
-
-/// Both tests run on a one-thread global rayon pool (as `RAYON_NUM_THREADS=1`): with several
-/// threads, some composed burn-flex ops do not give the same bits from run to run (an open
-/// defect, not a resume one), and the resume test compares bits.
-fn one_thread() {
-    static ONCE: Once = Once::new();
-    ONCE.call_once(|| {
-        rayon::ThreadPoolBuilder::new()
-            .num_threads(1)
-            .build_global()
-            .unwrap();
-    });
+/// Runs `f` on a rayon pool of `threads` workers (burn-flex's parallel kernels use the current
+/// pool), so one test can compare runs made with different thread counts.
+fn on_threads<T: Send>(threads: usize, f: impl FnOnce() -> T + Send) -> T {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .unwrap()
+        .install(f)
 }
 
 #[test]
-#[ignore = "fails: two runs of the same config and seed in one process already differ at step 1 (open defect of issue 10)"]
 fn a_run_stopped_and_resumed_ends_with_the_weights_of_an_uninterrupted_run() {
-    one_thread();
     let (n, never) = (2, AtomicBool::new(false));
+    // The uninterrupted run on one thread, the interrupted one on three: the bits must not
+    // depend on the thread count either.
     let straight = tempfile::tempdir().unwrap();
-    let mut a = Trainer::create(small_config(2 * n), straight.path()).unwrap();
-    assert_eq!(
-        a.run(None, &never, &mut Quiet).unwrap(),
-        RunOutcome::Finished { step: 2 * n }
-    );
+    let a = on_threads(1, || {
+        let mut a = Trainer::create(small_config(2 * n), straight.path()).unwrap();
+        assert_eq!(
+            a.run(None, &never, &mut Quiet).unwrap(),
+            RunOutcome::Finished { step: 2 * n }
+        );
+        a
+    });
 
     let split = tempfile::tempdir().unwrap();
-    let mut b = Trainer::create(small_config(2 * n), split.path()).unwrap();
-    assert_eq!(
-        b.run(Some(n), &never, &mut Quiet).unwrap(),
-        RunOutcome::Stopped { step: n }
-    );
-    drop(b);
-    let mut b = Trainer::resume(split.path()).unwrap();
-    assert_eq!(b.step(), n);
-    assert_eq!(
-        b.run(None, &never, &mut Quiet).unwrap(),
-        RunOutcome::Finished { step: 2 * n }
-    );
+    let b = on_threads(3, || {
+        let mut b = Trainer::create(small_config(2 * n), split.path()).unwrap();
+        assert_eq!(
+            b.run(Some(n), &never, &mut Quiet).unwrap(),
+            RunOutcome::Stopped { step: n }
+        );
+        drop(b);
+        let mut b = Trainer::resume(split.path()).unwrap();
+        assert_eq!(b.step(), n);
+        assert_eq!(
+            b.run(None, &never, &mut Quiet).unwrap(),
+            RunOutcome::Finished { step: 2 * n }
+        );
+        b
+    });
 
     let weights = |dir: &Path| std::fs::read(dir.join(WEIGHTS_FILE)).unwrap();
     let (la, lb) = (losses(&a), losses(&b));
@@ -113,13 +91,13 @@ fn a_run_stopped_and_resumed_ends_with_the_weights_of_an_uninterrupted_run() {
     assert_eq!(la.len(), lb.len());
     for ((sa, va), (sb, vb)) in la.iter().zip(&lb) {
         assert_eq!(sa, sb);
-        assert!(
-            (va - vb).abs() <= 1e-4 * va.abs(),
-            "step {sa}: loss {va} vs {vb}"
-        );
+        assert!(va.to_bits() == vb.to_bits(), "step {sa}: loss {va} vs {vb}");
     }
     let first = weights(straight.path());
-    assert_close_weights(&first, &weights(split.path()));
+    assert!(
+        first == weights(split.path()),
+        "resumed weights differ from the uninterrupted run's"
+    );
     // The weights moved: a resume that silently restarted from step 0 would not pass.
     let fresh = tempfile::tempdir().unwrap();
     Trainer::create(small_config(2 * n), fresh.path()).unwrap();
@@ -137,7 +115,6 @@ fn a_run_stopped_and_resumed_ends_with_the_weights_of_an_uninterrupted_run() {
 
 #[test]
 fn bad_checkpoints_and_run_directories_are_typed_errors_naming_the_file() {
-    one_thread();
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
     Trainer::create(small_config(3), &run).unwrap();
