@@ -60,8 +60,15 @@ fn train_stops_resumes_and_its_weights_register_a_pair() {
         assert!(s["loss"].as_f64().unwrap().is_finite());
         assert!(s["timings"]["forward_ms"].as_f64().unwrap() > 0.0);
     }
-    let log = std::fs::read_to_string(run.join("log.jsonl")).unwrap();
-    assert!(log.contains(r#""kind":"validation""#), "{log}");
+    // The initial weights are validated once (the baseline), then at the end of the budget.
+    let validated: Vec<u64> = std::fs::read_to_string(run.join("log.jsonl"))
+        .unwrap()
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter(|v| v["kind"] == "validation" && v["set"] == "synthetic")
+        .map(|v| v["step"].as_u64().unwrap())
+        .collect();
+    assert_eq!(validated, [0, 3]);
     let png = std::fs::read(run.join("curves.png")).unwrap();
     assert_eq!(&png[..4], b"\x89PNG");
 

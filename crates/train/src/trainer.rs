@@ -559,8 +559,8 @@ impl Trainer {
     }
 
     /// Runs to the budget, or until step `stop_at`, or until `stop` is set (checked after each
-    /// step: the current step is finished first). Validates every `validation.every` steps and
-    /// at the end of the budget, checkpoints every `checkpoint.every` steps and whenever it
+    /// step: the current step is finished first). Validates the initial weights of a fresh run
+    /// (step 0, once), then every `validation.every` steps and at the end of the budget, checkpoints every `checkpoint.every` steps and whenever it
     /// returns.
     ///
     /// # Errors
@@ -573,6 +573,18 @@ impl Trainer {
     ) -> Result<RunOutcome> {
         let total = self.config.steps;
         observer.on_start(self.step, total);
+        // The initial weights' validation: the baseline every curve starts from.
+        let has_sets = !(self.validation.is_empty() && self.real.is_empty());
+        let baseline_logged = self
+            .log
+            .records
+            .iter()
+            .any(|r| matches!(r, LogRecord::Validation(v) if v.step == 0));
+        if self.step == 0 && has_sets && !baseline_logged {
+            for r in self.validate()? {
+                observer.on_validation(&r);
+            }
+        }
         if self.step < total && stop_at.is_some_and(|k| self.step >= k) {
             return Ok(RunOutcome::Stopped { step: self.step });
         }

@@ -1,5 +1,5 @@
 //! The trainer learns: the tiny model overfits one synthetic pair, its loss falls by at least
-//! half and the test-time inlier ratio on that pair rises from 0 to above 0.15.
+//! half and the test-time inlier ratio on that pair rises from 0 to above 0.5.
 
 use std::path::Path;
 use std::sync::atomic::AtomicBool;
@@ -11,7 +11,7 @@ use se3et_train::log::LogRecord;
 use se3et_train::validate::{self, PreparedPair};
 use se3et_train::{Quiet, RunOutcome, TrainConfig, Trainer};
 
-const STEPS: usize = 150;
+const STEPS: usize = 300;
 
 #[test]
 fn the_tiny_model_overfits_one_synthetic_pair() {
@@ -86,10 +86,9 @@ fn the_tiny_model_overfits_one_synthetic_pair() {
         before.loss,
         after.loss
     );
-    // The bar is IR > 0.5; 150 steps of the tiny model reach about 0.2 (from 0), so this
-    // asserts a clear rise only, not that bar.
+    // 300 steps reach about 0.9 (150 reach about 0.2).
     assert!(
-        after.ir > 0.15 && after.ir > before.ir,
+        after.ir > 0.5 && after.ir > before.ir,
         "inlier ratio {:.3} -> {:.3}",
         before.ir,
         after.ir

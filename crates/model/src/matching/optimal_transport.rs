@@ -124,8 +124,8 @@ impl LearnableLogOptimalTransport {
         .mask_fill(col_valid_padded.bool_not(), -INF);
 
         // Log-domain Sinkhorn iterations, starting from u = v = 0.
+        let shape = [batch, num_rows + 1, num_cols + 1];
         if crate::host::enabled(&padded) {
-            let shape = [batch, num_rows + 1, num_cols + 1];
             use crate::host::HostView;
             let (log_mu, log_nu, norm) = (
                 HostView::new(&log_mu),
@@ -143,6 +143,18 @@ impl LearnableLogOptimalTransport {
                 );
             });
         }
+        if crate::host::trainable(&padded) {
+            let rows = batch * (num_rows + 1);
+            let op = SinkhornOp {
+                shape,
+                num_iterations: self.num_iterations,
+            };
+            let out = crate::backward::apply(
+                op,
+                [padded.reshape([rows, num_cols + 1]), log_mu, log_nu, norm],
+            );
+            return out.reshape(shape);
+        }
         let log_mu = log_mu.reshape([batch, num_rows + 1, 1]);
         let log_nu = log_nu.reshape([batch, 1, num_cols + 1]);
         let mut u = Tensor::<3>::zeros([batch, num_rows + 1, 1], &device);
@@ -156,10 +168,8 @@ impl LearnableLogOptimalTransport {
 }
 
 /// The fused-kernel path of the Sinkhorn loop (see [`crate::host`]): the iterations of
-/// [`LearnableLogOptimalTransport::forward`] per batch entry, on a matrix that stays in cache,
-/// with the same max-shifted log-sum-exp; `z` becomes `z + u + v - norm`. Both updates run
-/// along the rows of `z` or of its transpose, element-wise over the other axis, so that they
-/// vectorise.
+/// [`LearnableLogOptimalTransport::forward`] per batch entry ([`sinkhorn_entry`]); `z` becomes
+/// `z + u + v - norm`.
 ///
 /// # Shapes
 /// - `z`: `[B, R, C]` row-major, `log_mu`: `[B, R]`, `log_nu`: `[B, C]`, `norm`: `[B]`.
@@ -175,26 +185,221 @@ fn sinkhorn_fused(
     z.par_chunks_mut(rows * cols)
         .enumerate()
         .for_each(|(b, z)| {
-            let (mu, nu) = (&log_mu[b * rows..][..rows], &log_nu[b * cols..][..cols]);
-            let mut z_t = vec![0.0f32; rows * cols];
-            for (i, row) in z.chunks_exact(cols).enumerate() {
-                for (j, &x) in row.iter().enumerate() {
-                    z_t[j * rows + i] = x;
-                }
-            }
-            let mut u = vec![0.0f32; rows];
-            let mut v = vec![0.0f32; cols];
-            let mut scratch = (vec![0.0f32; rows.max(cols)], vec![0.0f32; rows.max(cols)]);
-            for _ in 0..num_iterations {
-                log_marginal_update(&mut u, mu, &z_t, &v, &mut scratch);
-                log_marginal_update(&mut v, nu, z, &u, &mut scratch);
-            }
-            for (row, &ui) in z.chunks_exact_mut(cols).zip(&u) {
-                for (x, &vj) in row.iter_mut().zip(&v) {
-                    *x = *x + ui + vj - norm[b];
-                }
-            }
+            let mut potentials = vec![0.0f32; potentials_len(rows, cols, num_iterations)];
+            let marginals = (&log_mu[b * rows..][..rows], &log_nu[b * cols..][..cols]);
+            sinkhorn_entry(z, marginals, norm[b], cols, num_iterations, &mut potentials);
         });
+}
+
+/// Floats of one batch entry's potentials in [`sinkhorn_entry`]: `v_0 .. v_T`, then
+/// `u_1 .. u_T`.
+fn potentials_len(rows: usize, cols: usize, num_iterations: usize) -> usize {
+    (num_iterations + 1) * cols + num_iterations * rows
+}
+
+/// `z` transposed: `(rows, cols)` row-major in, `(cols, rows)` row-major out.
+fn transposed(z: &[f32], rows: usize, cols: usize) -> Vec<f32> {
+    let mut z_t = vec![0.0f32; rows * cols];
+    for (i, row) in z.chunks_exact(cols).enumerate() {
+        for (j, &x) in row.iter().enumerate() {
+            z_t[j * rows + i] = x;
+        }
+    }
+    z_t
+}
+
+/// The Sinkhorn iterations of one `(R, C)` matrix on a copy that stays in cache, with the
+/// composed path's max-shifted log-sum-exp; `z` becomes `z + u_T + v_T - norm`. Both updates
+/// run along the rows of `z` or of its transpose, element-wise over the other axis, so that
+/// they vectorise. Every iteration's potentials are left in `potentials` (zeroed on entry,
+/// [`potentials_len`] long), which the backward pass replays.
+fn sinkhorn_entry(
+    z: &mut [f32],
+    (log_mu, log_nu): (&[f32], &[f32]),
+    norm: f32,
+    cols: usize,
+    num_iterations: usize,
+    potentials: &mut [f32],
+) {
+    let rows = z.len() / cols;
+    let z_t = transposed(z, rows, cols);
+    let (vs, us) = potentials.split_at_mut((num_iterations + 1) * cols);
+    let mut scratch = (vec![0.0f32; rows.max(cols)], vec![0.0f32; rows.max(cols)]);
+    for t in 0..num_iterations {
+        let (v_done, v_next) = vs.split_at_mut((t + 1) * cols);
+        let u = &mut us[t * rows..][..rows];
+        log_marginal_update(u, log_mu, &z_t, &v_done[t * cols..], &mut scratch);
+        log_marginal_update(&mut v_next[..cols], log_nu, z, u, &mut scratch);
+    }
+    // u_T (0 without iterations) and v_T.
+    let u = num_iterations
+        .checked_sub(1)
+        .map(|t| &us[t * rows..][..rows]);
+    let v = &vs[num_iterations * cols..][..cols];
+    for (i, row) in z.chunks_exact_mut(cols).enumerate() {
+        let ui = u.map_or(0.0, |u| u[i]);
+        for (x, &vj) in row.iter_mut().zip(v) {
+            *x = *x + ui + vj - norm;
+        }
+    }
+}
+
+/// The Sinkhorn loop of [`LearnableLogOptimalTransport::forward`] as one autodiff node on the
+/// fused training path ([`crate::backward`]); inputs `(Z, log_mu, log_nu, norm)` with `Z` the
+/// padded, masked scores, batch entries stacked along the rows. Only `Z` gets a gradient (the
+/// marginals are constants of the masks).
+///
+/// Backward: the unrolled iterations in reverse, as autodiff would replay them. With
+/// `P_t = softmax_j(Z + v_{t-1})` (rows) and `Q_t = softmax_i(Z + u_t)` (columns), and adjoints
+/// `ū_T = Σ_j G`, `v̄_T = Σ_i G` of the output gradient `G`: for `t = T .. 1`,
+/// `dZ -= v̄_t ⊙ Q_t`, `ū_t -= Σ_j v̄_t Q_t`, then `dZ -= ū_t ⊙ P_t`, `v̄_{t-1} = -Σ_i ū_t P_t`;
+/// `dZ` starts at `G`.
+#[derive(Debug)]
+struct SinkhornOp {
+    /// `[B, R, C]` of the padded scores.
+    shape: [usize; 3],
+    num_iterations: usize,
+}
+
+impl crate::backward::FusedOp<4> for SinkhornOp {
+    /// `Z` and every batch entry's potentials.
+    type Saved = (Tensor<2>, std::sync::Arc<Vec<f32>>);
+
+    fn forward(&self, [z, log_mu, log_nu, norm]: [Tensor<2>; 4]) -> (Tensor<2>, Self::Saved) {
+        use crate::host::HostView;
+        use rayon::prelude::*;
+        let [batch, rows, cols] = self.shape;
+        let per_entry = potentials_len(rows, cols, self.num_iterations);
+        let (mu, nu, norm) = (
+            HostView::new(&log_mu),
+            HostView::new(&log_nu),
+            HostView::new(&norm),
+        );
+        let mut out = HostView::new(&z).values().to_vec();
+        let mut potentials = vec![0.0f32; batch * per_entry];
+        out.par_chunks_mut(rows * cols)
+            .zip(potentials.par_chunks_mut(per_entry))
+            .enumerate()
+            .for_each(|(b, (z, potentials))| {
+                let marginals = (
+                    &mu.values()[b * rows..][..rows],
+                    &nu.values()[b * cols..][..cols],
+                );
+                let norm = norm.values()[b];
+                sinkhorn_entry(z, marginals, norm, cols, self.num_iterations, potentials);
+            });
+        let out = crate::host::from_host(out, [batch * rows, cols], &z.device());
+        (out, (z, std::sync::Arc::new(potentials)))
+    }
+
+    fn backward(
+        self,
+        (z, potentials): Self::Saved,
+        grad: Tensor<2>,
+        [want_z, ..]: [bool; 4],
+    ) -> [Option<Tensor<2>>; 4] {
+        use crate::host::HostView;
+        use rayon::prelude::*;
+        if !want_z {
+            return [None, None, None, None];
+        }
+        let [batch, rows, cols] = self.shape;
+        let per_entry = potentials_len(rows, cols, self.num_iterations);
+        let z_values = HostView::new(&z);
+        let mut dz = HostView::new(&grad).values().to_vec();
+        dz.par_chunks_mut(rows * cols)
+            .zip(z_values.values().par_chunks(rows * cols))
+            .zip(potentials.par_chunks(per_entry))
+            .for_each(|((dz, z), potentials)| {
+                sinkhorn_entry_backward(dz, z, potentials, cols, self.num_iterations);
+            });
+        let dz = crate::host::from_host(dz, [batch * rows, cols], &grad.device());
+        [Some(dz), None, None, None]
+    }
+}
+
+/// The backward pass of [`sinkhorn_entry`] on one `(R, C)` matrix (see [`SinkhornOp`]): `dz`
+/// holds the output gradient on entry and the gradient of `z` on return.
+fn sinkhorn_entry_backward(
+    dz: &mut [f32],
+    z: &[f32],
+    potentials: &[f32],
+    cols: usize,
+    num_iterations: usize,
+) {
+    let rows = z.len() / cols;
+    let z_t = transposed(z, rows, cols);
+    let (vs, us) = potentials.split_at((num_iterations + 1) * cols);
+    let mut u_bar: Vec<f32> = dz.chunks_exact(cols).map(|row| row.iter().sum()).collect();
+    let mut v_bar = vec![0.0f32; cols];
+    for row in dz.chunks_exact(cols) {
+        v_bar.iter_mut().zip(row).for_each(|(s, &g)| *s += g);
+    }
+    // The column-softmax terms, accumulated transposed and added at the end.
+    let mut dz_t = vec![0.0f32; rows * cols];
+    let mut weights = vec![0.0f32; rows.max(cols)];
+    let mut next_v_bar = vec![0.0f32; cols];
+    for t in (0..num_iterations).rev() {
+        let u = &us[t * rows..][..rows];
+        let v_prev = &vs[t * cols..][..cols];
+        // v_{t+1} = log_nu - LSE_i(Z + u_{t+1}), per column.
+        for ((column, d_column), &vb) in z_t
+            .chunks_exact(rows)
+            .zip(dz_t.chunks_exact_mut(rows))
+            .zip(&v_bar)
+        {
+            let scale = vb / softmax_weights(column, u, &mut weights[..rows]);
+            for ((d, ub), &w) in d_column
+                .iter_mut()
+                .zip(u_bar.iter_mut())
+                .zip(&weights[..rows])
+            {
+                let g = scale * w;
+                *d -= g;
+                *ub -= g;
+            }
+        }
+        // u_{t+1} = log_mu - LSE_j(Z + v_t), per row.
+        next_v_bar.fill(0.0);
+        for ((row, d_row), &ub) in z
+            .chunks_exact(cols)
+            .zip(dz.chunks_exact_mut(cols))
+            .zip(&u_bar)
+        {
+            let scale = ub / softmax_weights(row, v_prev, &mut weights[..cols]);
+            for ((d, vb), &w) in d_row
+                .iter_mut()
+                .zip(next_v_bar.iter_mut())
+                .zip(&weights[..cols])
+            {
+                let g = scale * w;
+                *d -= g;
+                *vb -= g;
+            }
+        }
+        std::mem::swap(&mut v_bar, &mut next_v_bar);
+        u_bar.fill(0.0);
+    }
+    for (i, row) in dz.chunks_exact_mut(cols).enumerate() {
+        for (j, d) in row.iter_mut().enumerate() {
+            *d += dz_t[j * rows + i];
+        }
+    }
+}
+
+/// `weights = exp(x + shift - max)` and returns their sum (the softmax of `x + shift` is
+/// `weights / sum`), shifted by the maximum as the forward's log-sum-exp.
+fn softmax_weights(x: &[f32], shift: &[f32], weights: &mut [f32]) -> f32 {
+    let max = x
+        .iter()
+        .zip(shift)
+        .fold(f32::NEG_INFINITY, |m, (&a, &b)| m.max(a + b));
+    let mut sum = 0.0;
+    for ((w, &a), &b) in weights.iter_mut().zip(x).zip(shift) {
+        *w = crate::host::exp(a + b - max);
+        sum += *w;
+    }
+    sum
 }
 
 /// `out[i] = target[i] − log Σ_k exp(matrix[k, i] + shift[k])`, with the log-sum-exp shifted
@@ -392,9 +597,83 @@ mod tests {
         }
     }
 
+    /// The output and the gradients of scores and alpha of `Σ exp(out) · w` for a batch of two
+    /// score matrices with masked rows and columns, 100 iterations, on the current path.
+    fn ot_gradients(device: &Device) -> (Vec<f32>, Vec<f32>, f32) {
+        let (batch, rows, cols) = (2, 9, 7);
+        let scores: Vec<f32> = (0..batch * rows * cols)
+            .map(|k| (((k * 37 + 11) % 29) as f32 - 14.0) * 0.21)
+            .collect();
+        let weights: Vec<f32> = (0..batch * (rows + 1) * (cols + 1))
+            .map(|k| ((k * 13 % 17) as f32) * 0.1 - 0.6)
+            .collect();
+        let row_valid: Vec<bool> = (0..batch * rows).map(|k| k % 5 != 3).collect();
+        let col_valid: Vec<bool> = (0..batch * cols).map(|k| k % 4 != 1).collect();
+        let ot = OptimalTransportConfig {
+            num_iterations: 100,
+            init_alpha: 0.7,
+        }
+        .init(device);
+        let scores_tensor =
+            Tensor::<3>::from_data(TensorData::new(scores, [batch, rows, cols]), device)
+                .require_grad();
+        let out = ot.forward(
+            scores_tensor.clone(),
+            bool_tensor(&row_valid, [batch, rows], device),
+            bool_tensor(&col_valid, [batch, cols], device),
+        );
+        let w = Tensor::<3>::from_data(
+            TensorData::new(weights, [batch, rows + 1, cols + 1]),
+            device,
+        );
+        let grads = (out.clone().exp() * w).sum().backward();
+        let grad_scores = tensor_values(&scores_tensor.grad(&grads).expect("score gradient"));
+        let grad_alpha = tensor_values(&ot.alpha.val().grad(&grads).expect("alpha gradient"))[0];
+        (tensor_values(&out), grad_scores, grad_alpha)
+    }
+
+    /// The fused training node (forward kernel, unrolled backward) against its composed twin's
+    /// autodiff.
+    #[test]
+    fn fused_training_sinkhorn_matches_the_composed_twin_and_its_gradients() {
+        let device = Device::flex().autodiff();
+        let (out, grad_scores, grad_alpha) = ot_gradients(&device);
+        let (out_c, grad_scores_c, grad_alpha_c) = crate::host::composed(|| ot_gradients(&device));
+        // Valid entries only: masked ones are about -1e12 on both paths.
+        let valid: Vec<(f32, f32)> = out
+            .iter()
+            .zip(&out_c)
+            .filter(|(a, _)| **a > -1e6)
+            .map(|(&a, &b)| (a, b))
+            .collect();
+        assert!(valid.len() > out.len() / 2);
+        for (a, b) in valid {
+            assert!((a - b).abs() < 1e-4 * (1.0 + b.abs()), "output {a} vs {b}");
+        }
+        let scale = grad_scores_c.iter().fold(0.0f32, |m, g| m.max(g.abs()));
+        assert!(scale > 1e-3, "degenerate test: gradients vanish");
+        for (k, (a, b)) in grad_scores.iter().zip(&grad_scores_c).enumerate() {
+            assert!(
+                (a - b).abs() < 1e-4 * scale,
+                "d/dscore[{k}]: fused {a}, composed {b}"
+            );
+        }
+        assert!(
+            (grad_alpha - grad_alpha_c).abs() < 1e-4 * (1.0 + grad_alpha_c.abs()),
+            "d/dalpha: fused {grad_alpha}, composed {grad_alpha_c}"
+        );
+    }
+
     #[test]
     fn log_optimal_transport_gradients_match_central_differences() {
         let device = Device::flex().autodiff();
+        // The fused training node, then the composed twin.
+        check_gradients_by_central_differences(&device);
+        crate::host::composed(|| check_gradients_by_central_differences(&device));
+    }
+
+    fn check_gradients_by_central_differences(device: &Device) {
+        let device = device.clone();
         let (rows, cols) = (3, 4);
         let scores: Vec<f32> = (0..rows * cols)
             .map(|k| ((k * 5 % 7) as f32 - 3.0) * 0.3)
