@@ -237,7 +237,10 @@ impl TrainConfig {
     /// As [`Self::from_toml_str`], and [`TrainError::Io`].
     pub fn from_file(path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path).map_err(crate::error::io_error(path))?;
-        let base = path.parent().unwrap_or(Path::new("."));
+        // Absolute, so that the paths written into a run's train.toml do not depend on the
+        // directory `se3et train --resume` is run from.
+        let absolute_path = std::path::absolute(path).map_err(crate::error::io_error(path))?;
+        let base = absolute_path.parent().unwrap_or(Path::new("/"));
         Self::from_toml_str(&text, path, base)
     }
 

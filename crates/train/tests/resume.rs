@@ -183,3 +183,21 @@ fn bad_checkpoints_and_run_directories_are_typed_errors_naming_the_file() {
     let err = Trainer::resume(&foreign).err().unwrap();
     assert!(matches!(err, TrainError::ForeignCheckpoint { .. }), "{err}");
 }
+
+/// A config named by a relative path stores absolute paths in the run's train.toml, so
+/// `--resume` works from any directory.
+#[test]
+fn a_config_read_through_a_relative_path_resolves_its_paths_absolutely() {
+    let config = TrainConfig::from_file(Path::new("../../configs/train/i2_synth.toml")).unwrap();
+    match &config.data.source {
+        PairSource::SynthDir { dir } => {
+            assert!(dir.is_absolute(), "{}", dir.display());
+            assert!(dir.ends_with("data/synth-train"), "{}", dir.display());
+        }
+        other => panic!("i2_synth.toml reads a synth directory, not {other:?}"),
+    }
+    let text = config.to_toml_string().unwrap();
+    let again = TrainConfig::from_toml_str(&text, Path::new("train.toml"), Path::new("/elsewhere"))
+        .unwrap();
+    assert_eq!(again.data.source, config.data.source);
+}
