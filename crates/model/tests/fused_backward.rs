@@ -22,6 +22,10 @@ use se3et_model::backbone::{
 };
 use se3et_model::host;
 use se3et_model::test_util::{demo_crop, tensor_values, tiny_cloud};
+use se3et_model::transformer::embedding::EmbeddingConfig;
+use se3et_model::transformer::{
+    AngleReduction, DEFAULT_ANGLE_TABLE_STEP, DEFAULT_DISTANCE_TABLE_STEP,
+};
 
 fn device() -> Device {
     Device::flex().autodiff()
@@ -240,6 +244,59 @@ fn group_norm_and_leaky_relu_backward_match_composed_and_finite_differences() {
         // activation is checked against the composed twin only.
         case.check(seed + 3, 1e-5, (!leaky).then_some((1e-2, 2e-3)));
     }
+}
+
+/// The table embedding of the transformer (distance and angle tables from `proj_d`, `proj_a`,
+/// Hermite-interpolated per pair and angle, the angles reduced by max or mean): the gradients
+/// of both projections' weights and biases. `num_points` = 140 gives 19,600 pairs, more than
+/// one partial sum of the backward's table scatter.
+fn embedding_case(reduction: AngleReduction, num_points: usize, seed: u64, fd: Option<(f32, f64)>) {
+    let d = 8;
+    let config = EmbeddingConfig {
+        hidden_dim: d,
+        sigma_d: 0.2,
+        sigma_a: 15.0,
+        angle_k: 3,
+        reduction_a: reduction,
+        n_level_equiv: 0,
+        angle_table_step: DEFAULT_ANGLE_TABLE_STEP,
+        distance_table_step: DEFAULT_DISTANCE_TABLE_STEP,
+    };
+    let coordinates = random(3 * num_points, seed);
+    let points: Vec<[f32; 3]> = coordinates
+        .chunks_exact(3)
+        .map(|p| [p[0], 0.8 * p[1], 0.6 * p[2]])
+        .collect();
+    let embedding = config.init(Vec::new(), &device());
+    let run = |t: &Inputs<'_>| {
+        let mut embedding = embedding.clone();
+        embedding.proj_d.weight = Param::from_tensor(t.get(0));
+        embedding.proj_d.bias = Some(Param::from_tensor(t.get(1)));
+        embedding.proj_a.weight = Param::from_tensor(t.get(2));
+        embedding.proj_a.bias = Some(Param::from_tensor(t.get(3)));
+        let out = embedding.forward(&points).expect("embedding");
+        out.embeddings.reshape([-1])
+    };
+    let case = Case {
+        values: vec![
+            random(d * d, seed + 1),
+            random(d, seed + 2),
+            random(d * d, seed + 3),
+            random(d, seed + 4),
+        ],
+        shapes: vec![vec![d, d], vec![d], vec![d, d], vec![d]],
+        run: &run,
+    };
+    case.check(seed + 5, 1e-4, fd);
+}
+
+#[test]
+fn embedding_backward_matches_composed_and_finite_differences() {
+    // Linear in the projections with the mean; the max switches where a step crosses a tie,
+    // so it is compared with the composed twin only.
+    embedding_case(AngleReduction::Mean, 20, 80, Some((1e-2, 2e-3)));
+    embedding_case(AngleReduction::Max, 20, 90, None);
+    embedding_case(AngleReduction::Max, 140, 100, None);
 }
 
 #[test]

@@ -294,9 +294,7 @@ impl Table {
 
     /// The lower grid row and the position `t ∈ [0, 1]` towards the upper one, for index `x`.
     fn bracket(&self, x: f32) -> (usize, f32) {
-        let position = f64::from(x) / self.step;
-        let i = (position.floor().max(0.0) as usize).min(self.last - 1);
-        (i, (position - i as f64) as f32)
+        bracket(x, self.step, self.last)
     }
 
     /// Hermite interpolation of the table at `indices`.
@@ -330,32 +328,77 @@ impl Table {
     }
 }
 
-/// A [`Table`]'s rows on the host, for the fused kernel.
-struct HostTable {
-    values: crate::host::HostView,
-    slopes: crate::host::HostView,
+/// A [`Table`]'s rows on the host with its grid, for the fused kernels.
+struct HostTable<'a> {
+    values: &'a [f32],
+    slopes: &'a [f32],
     width: usize,
+    step: f64,
+    last: usize,
 }
 
-impl HostTable {
-    fn new(table: &Table) -> Self {
-        Self {
-            values: crate::host::HostView::new(&table.values),
-            slopes: crate::host::HostView::new(&table.slopes),
-            width: table.values.dims()[1],
-        }
+/// The lower row of the grid `i·step, i = 0..=last` below `x` (clamped to `[0, last − 1]`) and
+/// the position `t` towards the upper one.
+fn bracket(x: f32, step: f64, last: usize) -> (usize, f32) {
+    let position = f64::from(x) / step;
+    let i = (position.floor().max(0.0) as usize).min(last - 1);
+    (i, (position - i as f64) as f32)
+}
+
+/// The [`HostTable`] of a table's `[values, slopes]` views and its `(step, last)` grid.
+fn host_table(
+    views: &[crate::host::HostView],
+    width: usize,
+    (step, last): (f64, usize),
+) -> HostTable<'_> {
+    HostTable {
+        values: views[0].values(),
+        slopes: views[1].values(),
+        width,
+        step,
+        last,
+    }
+}
+
+impl HostTable<'_> {
+    /// As [`Table::bracket`].
+    fn bracket(&self, x: f32) -> (usize, f32) {
+        bracket(x, self.step, self.last)
     }
 
     /// The Hermite interpolant between grid rows `i` and `i + 1` at `t`, channel by channel.
     fn interpolate(&self, i: usize, t: f32) -> impl Iterator<Item = f32> + '_ {
         let d = self.width;
-        let (p0, p1) = self.values.values()[i * d..(i + 2) * d].split_at(d);
-        let (m0, m1) = self.slopes.values()[i * d..(i + 2) * d].split_at(d);
+        let (p0, p1) = self.values[i * d..(i + 2) * d].split_at(d);
+        let (m0, m1) = self.slopes[i * d..(i + 2) * d].split_at(d);
         let [h00, h10, h01, h11] = hermite_weights(t);
         p0.iter()
             .zip(m0)
             .zip(p1.iter().zip(m1))
             .map(move |((&p0, &m0), (&p1, &m1))| h00 * p0 + h10 * m0 + h01 * p1 + h11 * m1)
+    }
+
+    /// Adds `g`'s share of the interpolant at `(i, t)` to the value and slope gradients, on
+    /// the channels `only` keeps.
+    fn scatter(
+        &self,
+        (values, slopes): (&mut [f32], &mut [f32]),
+        (i, t): (usize, f32),
+        g: &[f32],
+        only: impl Fn(usize) -> bool,
+    ) {
+        let d = self.width;
+        let [h00, h10, h01, h11] = hermite_weights(t);
+        let (v0, v1) = values[i * d..(i + 2) * d].split_at_mut(d);
+        let (s0, s1) = slopes[i * d..(i + 2) * d].split_at_mut(d);
+        for (c, &g) in g.iter().enumerate() {
+            if only(c) {
+                v0[c] += h00 * g;
+                s0[c] += h10 * g;
+                v1[c] += h01 * g;
+                s1[c] += h11 * g;
+            }
+        }
     }
 }
 
@@ -369,12 +412,11 @@ fn embed_fused(
     d_idx: &[f32],
     a_idx: &[f32],
     k: usize,
-    distance: &Table,
-    angle: &Table,
+    distance: &HostTable<'_>,
+    angle: &HostTable<'_>,
     reduction: AngleReduction,
 ) -> Vec<f32> {
-    let d = distance.values.dims()[1];
-    let (distance_rows, angle_rows) = (HostTable::new(distance), HostTable::new(angle));
+    let d = distance.width;
     let scale = match reduction {
         AngleReduction::Max => 1.0,
         AngleReduction::Mean => 1.0 / k as f32,
@@ -385,7 +427,7 @@ fn embed_fused(
         |reduced, (pair, e)| {
             for j in 0..k {
                 let (i, t) = angle.bracket(a_idx[pair * k + j]);
-                let values = angle_rows.interpolate(i, t);
+                let values = angle.interpolate(i, t);
                 match (j, reduction) {
                     (0, _) => reduced.iter_mut().zip(values).for_each(|(r, v)| *r = v),
                     (_, AngleReduction::Max) => {
@@ -400,13 +442,158 @@ fn embed_fused(
                 }
             }
             let (i, t) = distance.bracket(d_idx[pair]);
-            let values = distance_rows.interpolate(i, t);
+            let values = distance.interpolate(i, t);
             for ((o, v), &r) in e.iter_mut().zip(values).zip(reduced.iter()) {
                 *o = v + r * scale;
             }
         },
     );
     out
+}
+
+/// Pairs per partial sum of the table gradients; partials are added in order, so the result
+/// does not depend on the thread count.
+const PAIRS_PER_PARTIAL: usize = 16384;
+
+/// The backward pass of [`embed_fused`]: the gradients of the distance table's values and
+/// slopes, then the angle table's, from the output gradient `grad` `(N · N, d)`. With `max`,
+/// each channel's gradient goes to the first of the `k` angles that attains the maximum (the
+/// composed twin's `max_dim`).
+fn embed_fused_backward(
+    grad: &[f32],
+    (d_idx, a_idx, k): (&[f32], &[f32], usize),
+    distance: &HostTable<'_>,
+    angle: &HostTable<'_>,
+    reduction: AngleReduction,
+) -> [Vec<f32>; 4] {
+    let d = distance.width;
+    let zeros = || {
+        [
+            vec![0.0f32; distance.values.len()],
+            vec![0.0f32; distance.slopes.len()],
+            vec![0.0f32; angle.values.len()],
+            vec![0.0f32; angle.slopes.len()],
+        ]
+    };
+    let partials: Vec<[Vec<f32>; 4]> = grad
+        .par_chunks(PAIRS_PER_PARTIAL * d)
+        .enumerate()
+        .map(|(block, grad)| {
+            let [mut dv, mut ds, mut av, mut as_] = zeros();
+            let (mut best, mut best_value) = (vec![0usize; d], vec![0.0f32; d]);
+            let mean = 1.0 / k as f32;
+            let mut scaled = vec![0.0f32; d];
+            for (local, g) in grad.chunks_exact(d).enumerate() {
+                let pair = block * PAIRS_PER_PARTIAL + local;
+                distance.scatter((&mut dv, &mut ds), distance.bracket(d_idx[pair]), g, |_| {
+                    true
+                });
+                let brackets = &a_idx[pair * k..(pair + 1) * k];
+                match reduction {
+                    AngleReduction::Max => {
+                        for (j, &x) in brackets.iter().enumerate() {
+                            let (i, t) = angle.bracket(x);
+                            for (c, v) in angle.interpolate(i, t).enumerate() {
+                                if j == 0 || v > best_value[c] {
+                                    (best[c], best_value[c]) = (j, v);
+                                }
+                            }
+                        }
+                        for (j, &x) in brackets.iter().enumerate() {
+                            angle.scatter((&mut av, &mut as_), angle.bracket(x), g, |c| {
+                                best[c] == j
+                            });
+                        }
+                    }
+                    AngleReduction::Mean => {
+                        scaled.iter_mut().zip(g).for_each(|(s, &g)| *s = g * mean);
+                        for &x in brackets {
+                            angle.scatter((&mut av, &mut as_), angle.bracket(x), &scaled, |_| true);
+                        }
+                    }
+                }
+            }
+            [dv, ds, av, as_]
+        })
+        .collect();
+    partials.into_iter().fold(zeros(), |mut total, partial| {
+        for (t, p) in total.iter_mut().zip(partial) {
+            t.iter_mut().zip(p).for_each(|(t, p)| *t += p);
+        }
+        total
+    })
+}
+
+/// The table embedding as one autodiff node on the fused training path ([`crate::backward`]):
+/// inputs the distance table's values and slopes, then the angle table's (each `(rows, d)`,
+/// functions of `proj_d` / `proj_a` through [`Table::new`]), output `E` as `(N · N, d)`.
+#[derive(Debug)]
+struct EmbedOp {
+    d_idx: Vec<f32>,
+    a_idx: Vec<f32>,
+    k: usize,
+    reduction: AngleReduction,
+    /// `(step, last)` of the distance table, then of the angle table.
+    grids: [(f64, usize); 2],
+}
+
+impl EmbedOp {
+    fn tables<'a>(
+        &self,
+        views: &'a [crate::host::HostView; 4],
+        width: usize,
+    ) -> [HostTable<'a>; 2] {
+        [0, 1].map(|t| host_table(&views[2 * t..], width, self.grids[t]))
+    }
+}
+
+impl crate::backward::FusedOp<4> for EmbedOp {
+    /// The four tables.
+    type Saved = [Tensor<2>; 4];
+
+    fn forward(&self, tables: [Tensor<2>; 4]) -> (Tensor<2>, Self::Saved) {
+        let width = tables[0].dims()[1];
+        let views = tables.each_ref().map(crate::host::HostView::new);
+        let [distance, angle] = self.tables(&views, width);
+        let out = embed_fused(
+            &self.d_idx,
+            &self.a_idx,
+            self.k,
+            &distance,
+            &angle,
+            self.reduction,
+        );
+        let out = crate::host::from_host(out, [self.d_idx.len(), width], &tables[0].device());
+        (out, tables)
+    }
+
+    fn backward(
+        self,
+        tables: Self::Saved,
+        grad: Tensor<2>,
+        wanted: [bool; 4],
+    ) -> [Option<Tensor<2>>; 4] {
+        if !wanted.contains(&true) {
+            return [None, None, None, None];
+        }
+        let width = tables[0].dims()[1];
+        let views = tables.each_ref().map(crate::host::HostView::new);
+        let [distance, angle] = self.tables(&views, width);
+        let grads = embed_fused_backward(
+            crate::host::HostView::new(&grad).values(),
+            (&self.d_idx, &self.a_idx, self.k),
+            &distance,
+            &angle,
+            self.reduction,
+        );
+        let device = grad.device();
+        let mut out = grads
+            .into_iter()
+            .zip(&tables)
+            .zip(wanted)
+            .map(|((g, table), w)| w.then(|| crate::host::from_host(g, table.dims(), &device)));
+        std::array::from_fn(|_| out.next().flatten())
+    }
 }
 
 impl GeometricStructureEmbedding {
@@ -456,8 +643,38 @@ impl GeometricStructureEmbedding {
             });
         let embeddings = match (&distance_table, &angle_table) {
             (Some(distance), Some(angle)) if crate::host::enabled(&distance.values) => {
-                let values = embed_fused(&d_idx, &a_idx, k, distance, angle, config.reduction_a);
+                let views = [
+                    &distance.values,
+                    &distance.slopes,
+                    &angle.values,
+                    &angle.slopes,
+                ]
+                .map(crate::host::HostView::new);
+                let values = embed_fused(
+                    &d_idx,
+                    &a_idx,
+                    k,
+                    &host_table(&views[..2], d, (distance.step, distance.last)),
+                    &host_table(&views[2..], d, (angle.step, angle.last)),
+                    config.reduction_a,
+                );
                 crate::host::from_host(values, [n, n, d], &device)
+            }
+            (Some(distance), Some(angle)) if crate::host::trainable(&distance.values) => {
+                let op = EmbedOp {
+                    d_idx,
+                    a_idx,
+                    k,
+                    reduction: config.reduction_a,
+                    grids: [(distance.step, distance.last), (angle.step, angle.last)],
+                };
+                let tables = [
+                    distance.values.clone(),
+                    distance.slopes.clone(),
+                    angle.values.clone(),
+                    angle.slopes.clone(),
+                ];
+                crate::backward::apply(op, tables).reshape([n, n, d])
             }
             _ => self.embed_composed(n, &d_idx, &a_idx, &div, &distance_table, &angle_table),
         };
