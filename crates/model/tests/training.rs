@@ -117,10 +117,19 @@ fn forward_train_gives_a_finite_loss_and_gradients_for_every_parameter() {
         without_gradient: Vec::new(),
     };
     model.visit(&mut census);
+    // `q·b_p` is constant along the keys, so the softmax cancels it: proj_p's bias has an exact
+    // zero gradient (the fused attention node gives it that; composed ops give rounding noise).
+    let (cancelled, missing): (Vec<&String>, Vec<&String>) = census
+        .without_gradient
+        .iter()
+        .partition(|name| name.ends_with("attention.attention.proj_p.bias"));
     assert!(
-        census.without_gradient.is_empty(),
-        "parameters without gradient: {:?}",
-        census.without_gradient
+        missing.is_empty(),
+        "parameters without gradient: {missing:?}"
+    );
+    assert!(
+        !cancelled.is_empty(),
+        "the tiny model has self-attention layers"
     );
     for group in ["backbone", "transformer", "optimal_transport.alpha"] {
         assert!(

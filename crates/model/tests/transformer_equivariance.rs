@@ -159,7 +159,15 @@ fn esa_is_anchor_permutation_equivariant_with_and_without_the_equivariant_term()
             );
             let what = format!("ESA (e = {d_equiv}) rotation {g}");
             assert_anchors_rotated(&out_g, &out, &tables, g, &what);
-            assert_anchors_rotated(&probabilities_g, &probabilities, &tables, g, &what);
+            let probabilities_of =
+                |p: &Option<Tensor<4>>| p.clone().expect("inference returns the probabilities");
+            assert_anchors_rotated(
+                &probabilities_of(&probabilities_g),
+                &probabilities_of(&probabilities),
+                &tables,
+                g,
+                &what,
+            );
         }
     }
 }

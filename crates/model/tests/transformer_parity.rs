@@ -82,7 +82,11 @@ fn self_eq_layer_matches_official_esa_of_se3et_i() {
     let embeddings = unbatched::<4, 3>(&fx, "input.embeddings");
     let (y, probabilities) = layer.forward_self_eq(x, embeddings, None);
     check(&fx, &y, "output.y");
-    check(&fx, &probabilities, "output.attention_scores");
+    check(
+        &fx,
+        &probabilities.expect("inference returns the probabilities"),
+        "output.attention_scores",
+    );
 }
 
 #[test]
@@ -99,7 +103,11 @@ fn self_eq_layer_with_equivariant_embedding_matches_official_esa_of_se3et_e() {
     let equiv = unbatched::<5, 4>(&fx, "input.equiv_embeddings");
     let (y, probabilities) = layer.forward_self_eq(x, embeddings, Some(equiv));
     check(&fx, &y, "output.y");
-    check(&fx, &probabilities, "output.attention_scores");
+    check(
+        &fx,
+        &probabilities.expect("inference returns the probabilities"),
+        "output.attention_scores",
+    );
 }
 
 #[test]
@@ -115,7 +123,11 @@ fn self_layer_matches_official_geotransformer_self_attention() {
     let embeddings = unbatched::<4, 3>(&fx, "input.embeddings");
     let (y, probabilities) = layer.forward_self(x, embeddings);
     check(&fx, &y, "output.y");
-    check(&fx, &probabilities, "output.attention_scores");
+    check(
+        &fx,
+        &probabilities.expect("inference returns the probabilities"),
+        "output.attention_scores",
+    );
 }
 
 #[test]

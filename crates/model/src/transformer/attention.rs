@@ -28,6 +28,7 @@ use burn::tensor::activation::{relu, softplus};
 use burn::tensor::{Device, Tensor, TensorData};
 
 use super::anchors::AnchorTables;
+use super::rpe_training::RpeAttentionOp;
 use super::{BlockKind, PositiveMap};
 
 /// The FFN `LN(x + squeeze(ReLU(expand(x))))` with a 2× hidden width (official `AttentionOutput`).
@@ -376,40 +377,76 @@ impl TransformerLayer {
         scores / (c as f64).sqrt()
     }
 
-    /// RPE attention on `(L, N, d)` features, returning the attended features and probabilities.
+    /// RPE attention on `(L, N, d)` features, returning the attended features and the
+    /// probabilities; on the fused training path (without `proj_eq`) one autodiff node
+    /// ([`RpeAttentionOp`]) that does not return the probabilities.
     fn rpe_attention(
         &self,
         x: Tensor<3>,
         embeddings: Tensor<3>,
         equiv: Option<Tensor<4>>,
-    ) -> (Tensor<3>, Tensor<4>) {
+    ) -> (Tensor<3>, Option<Tensor<4>>) {
         let projections = self.projections();
         let h = projections.num_heads;
-        let q = split_heads(linear(&projections.proj_q, x.clone()), h);
-        let k = split_heads(linear(&projections.proj_k, x.clone()), h);
-        let v = split_heads(linear(&projections.proj_v, x), h);
+        let x_device = x.device();
+        let q = linear(&projections.proj_q, x.clone());
+        let k = linear(&projections.proj_k, x.clone());
+        let v = linear(&projections.proj_v, x);
+        if crate::host::trainable(&q) && projections.proj_eq.is_none() {
+            let proj_p = projections
+                .proj_p
+                .as_ref()
+                .expect("self-attention layer without proj_p");
+            let [l, n, d] = q.dims();
+            let [_, m, de] = embeddings.dims();
+            let op = RpeAttentionOp {
+                anchors: l,
+                heads: h,
+            };
+            let rows = |x: Tensor<3>| x.reshape([l * n, d]);
+            let bias = match &proj_p.bias {
+                Some(bias) => bias.val().reshape([1, d]),
+                None => Tensor::zeros([1, d], &x_device),
+            };
+            let inputs = [
+                rows(q),
+                rows(k),
+                rows(v),
+                embeddings.reshape([n * m, de]),
+                proj_p.weight.val(),
+                bias,
+            ];
+            let hidden = crate::backward::apply(op, inputs).reshape([l, n, d]);
+            return (hidden, None);
+        }
+        let (q, k, v) = (split_heads(q, h), split_heads(k, h), split_heads(v, h));
         let probabilities = softmax_last(self.rpe_scores(q, k, embeddings, equiv));
         let hidden = merge_heads(probabilities.clone().matmul(v));
-        (hidden, probabilities)
+        (hidden, Some(probabilities))
     }
 
     /// SA: GeoTransformer geometric self-attention on invariant features (reference §4.3 a).
     ///
     /// # Shapes
     /// - `x`: `(N, d)`; `embeddings`: `(N, N, d)`
-    /// - output: `(N, d)` and the attention probabilities `(H, N, N)`
+    /// - output: `(N, d)` and the attention probabilities `(H, N, N)` (`None` on the fused
+    ///   training path)
     ///
     /// # Panics
     /// If the layer is not a `self` layer (no `proj_p`).
-    pub fn forward_self(&self, x: Tensor<2>, embeddings: Tensor<3>) -> (Tensor<2>, Tensor<3>) {
+    pub fn forward_self(
+        &self,
+        x: Tensor<2>,
+        embeddings: Tensor<3>,
+    ) -> (Tensor<2>, Option<Tensor<3>>) {
         let [n, d] = x.dims();
         let x3 = x.clone().reshape([1, n, d]);
         let (hidden, probabilities) = self.rpe_attention(x3, embeddings, None);
-        let [_, h, _, m] = probabilities.dims();
-        (
-            self.finish(x, hidden.reshape([n, d])),
-            probabilities.reshape([h, n, m]),
-        )
+        let probabilities = probabilities.map(|p| {
+            let [_, h, _, m] = p.dims();
+            p.reshape([h, n, m])
+        });
+        (self.finish(x, hidden.reshape([n, d])), probabilities)
     }
 
     /// ESA: per-anchor geometric self-attention with shared weights, plus the `q·proj_eq(EQ)`
@@ -417,7 +454,8 @@ impl TransformerLayer {
     ///
     /// # Shapes
     /// - `x`: `(A, N, d)`; `embeddings`: `(N, N, d)`; `equiv`: `(A, N, N, e)`
-    /// - output: `(A, N, d)` and the attention probabilities `(A, H, N, N)`
+    /// - output: `(A, N, d)` and the attention probabilities `(A, H, N, N)` (`None` on the
+    ///   fused training path without `proj_eq`)
     ///
     /// # Panics
     /// If the layer is not a `self_eq` layer, or it has `proj_eq` and `equiv` is `None`.
@@ -426,7 +464,7 @@ impl TransformerLayer {
         x: Tensor<3>,
         embeddings: Tensor<3>,
         equiv: Option<Tensor<4>>,
-    ) -> (Tensor<3>, Tensor<4>) {
+    ) -> (Tensor<3>, Option<Tensor<4>>) {
         let (hidden, probabilities) = self.rpe_attention(x.clone(), embeddings, equiv);
         (self.finish(x, hidden), probabilities)
     }
@@ -630,4 +668,118 @@ pub fn align_by_rotation_weights(
     );
     let pair = rotation_weights.matmul(mask).reshape([a, a]);
     pair.matmul(features.reshape([a, m * d])).reshape([a, m, d])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::test_util::{DeterministicParams, tensor_values, uniform_values};
+    use burn::module::Param;
+
+    /// `Σ R ⊙ hidden` of the RPE attention core and its gradients with respect to the input
+    /// features `x`, the embedding `E` and `proj_p`'s weight, on the current path.
+    fn core_gradients(
+        layer: &TransformerLayer,
+        [x, e, w]: [&[f32]; 3],
+        shape @ [l, n, d]: [usize; 3],
+        r: &[f32],
+    ) -> (f64, [Vec<f32>; 3]) {
+        let device = Device::flex().autodiff();
+        fn leaf<const D: usize>(values: &[f32], dims: [usize; D], device: &Device) -> Tensor<D> {
+            Tensor::from_data(TensorData::new(values.to_vec(), dims), device).require_grad()
+        }
+        let x = leaf(x, shape, &device);
+        let e = leaf(e, [n, n, d], &device);
+        let w = leaf(w, [d, d], &device);
+        let mut layer = layer.clone();
+        layer
+            .attention
+            .attention
+            .proj_p
+            .as_mut()
+            .expect("proj_p")
+            .weight = Param::from_tensor(w.clone());
+        let (hidden, _) = layer.rpe_attention(x.clone(), e.clone(), None);
+        let r = Tensor::<1>::from_data(TensorData::new(r.to_vec(), [l * n * d]), &device);
+        let loss = (hidden.reshape([l * n * d]) * r).sum();
+        let value = f64::from(tensor_values(&loss)[0]);
+        let grads = loss.backward();
+        let grad = |t: Tensor<2>| tensor_values(&t);
+        (
+            value,
+            [
+                grad(x.grad(&grads).expect("dx").reshape([l * n, d])),
+                grad(e.grad(&grads).expect("dE").reshape([n * n, d])),
+                grad(w.grad(&grads).expect("dW")),
+            ],
+        )
+    }
+
+    /// The fused RPE attention node (SA: one anchor, ESA: six) against the composed twin's
+    /// autodiff and against central differences of the fused forward.
+    #[test]
+    fn fused_rpe_attention_gradients_match_the_composed_twin_and_central_differences() {
+        let (d, n) = (8, 5);
+        for (kind, l, seed) in [(BlockKind::SelfAttention, 1, 1), (BlockKind::SelfEq, 6, 2)] {
+            let layer = TransformerLayerConfig {
+                d_model: d,
+                num_heads: 2,
+                kind,
+                d_equiv_embed: 0,
+                attn_r_positive: PositiveMap::Square,
+            }
+            .init(&Device::flex().autodiff())
+            .map(&mut DeterministicParams {
+                seed,
+                stride: 104_729,
+            });
+            let values = |count: usize, s: u64| -> Vec<f32> {
+                uniform_values(count, seed * 10 + s)
+                    .into_iter()
+                    .map(|v| v as f32)
+                    .collect()
+            };
+            let (x, e, w, r) = (
+                values(l * n * d, 1),
+                values(n * n * d, 2),
+                values(d * d, 3),
+                values(l * n * d, 4),
+            );
+            let shape = [l, n, d];
+            let (_, fused) = core_gradients(&layer, [&x, &e, &w], shape, &r);
+            let (_, composed) =
+                crate::host::composed(|| core_gradients(&layer, [&x, &e, &w], shape, &r));
+            for (input, (f, c)) in ["x", "E", "W_p"].iter().zip(fused.iter().zip(&composed)) {
+                let scale = c.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+                assert!(scale > 1e-4, "{kind:?} d/d{input}: the gradient vanishes");
+                for (k, (a, b)) in f.iter().zip(c).enumerate() {
+                    assert!(
+                        (a - b).abs() <= 1e-4 * scale,
+                        "{kind:?} d/d{input}[{k}]: fused {a}, composed {b}"
+                    );
+                }
+            }
+            let step = 1e-2f32;
+            for (i, analytic) in fused.iter().enumerate() {
+                let scale = analytic.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+                for k in (0..analytic.len()).step_by(7) {
+                    let mut inputs = [x.clone(), e.clone(), w.clone()];
+                    let at = |inputs: &[Vec<f32>; 3]| {
+                        let [x, e, w] = inputs;
+                        core_gradients(&layer, [x, e, w], shape, &r).0
+                    };
+                    inputs[i][k] += step;
+                    let plus = at(&inputs);
+                    inputs[i][k] -= 2.0 * step;
+                    let minus = at(&inputs);
+                    let numeric = ((plus - minus) / (2.0 * f64::from(step))) as f32;
+                    assert!(
+                        (numeric - analytic[k]).abs() <= 3e-3 * scale + 1e-4,
+                        "{kind:?} input {i}[{k}]: analytic {}, numeric {numeric}",
+                        analytic[k]
+                    );
+                }
+            }
+        }
+    }
 }

@@ -15,6 +15,7 @@
 pub mod anchors;
 pub mod attention;
 pub mod embedding;
+mod rpe_training;
 
 use crate::host::linear;
 use burn::module::Module;
