@@ -342,47 +342,52 @@ fn sinkhorn_entry_backward(
     for t in (0..num_iterations).rev() {
         let u = &us[t * rows..][..rows];
         let v_prev = &vs[t * cols..][..cols];
-        // v_{t+1} = log_nu - LSE_i(Z + u_{t+1}), per column.
-        for ((column, d_column), &vb) in z_t
-            .chunks_exact(rows)
-            .zip(dz_t.chunks_exact_mut(rows))
-            .zip(&v_bar)
-        {
-            let scale = vb / softmax_weights(column, u, &mut weights[..rows]);
-            for ((d, ub), &w) in d_column
-                .iter_mut()
-                .zip(u_bar.iter_mut())
-                .zip(&weights[..rows])
-            {
-                let g = scale * w;
-                *d -= g;
-                *ub -= g;
-            }
-        }
-        // u_{t+1} = log_mu - LSE_j(Z + v_t), per row.
+        // v_{t+1} = log_nu - LSE_i(Z + u_{t+1}), along the rows of Zᵀ.
+        lse_update_backward((&z_t, u), &v_bar, (&mut dz_t, &mut u_bar), &mut weights);
+        // u_{t+1} = log_mu - LSE_j(Z + v_t), along the rows of Z.
         next_v_bar.fill(0.0);
-        for ((row, d_row), &ub) in z
-            .chunks_exact(cols)
-            .zip(dz.chunks_exact_mut(cols))
-            .zip(&u_bar)
-        {
-            let scale = ub / softmax_weights(row, v_prev, &mut weights[..cols]);
-            for ((d, vb), &w) in d_row
-                .iter_mut()
-                .zip(next_v_bar.iter_mut())
-                .zip(&weights[..cols])
-            {
-                let g = scale * w;
-                *d -= g;
-                *vb -= g;
-            }
-        }
+        lse_update_backward(
+            (z, v_prev),
+            &u_bar,
+            (&mut *dz, &mut next_v_bar),
+            &mut weights,
+        );
         std::mem::swap(&mut v_bar, &mut next_v_bar);
         u_bar.fill(0.0);
     }
     for (i, row) in dz.chunks_exact_mut(cols).enumerate() {
         for (j, d) in row.iter_mut().enumerate() {
             *d += dz_t[j * rows + i];
+        }
+    }
+}
+
+/// The reverse of one potential update `out[i] = target[i] − LSE_k(matrix[i, k] + shift[k])`
+/// (rows of `matrix` as long as `shift`): with `out_bar` the adjoint of `out`, adds
+/// `−out_bar[i] · softmax_k(matrix[i] + shift)` to row `i` of `d_matrix` and its column sums to
+/// `shift_bar`.
+fn lse_update_backward(
+    (matrix, shift): (&[f32], &[f32]),
+    out_bar: &[f32],
+    (d_matrix, shift_bar): (&mut [f32], &mut [f32]),
+    weights: &mut [f32],
+) {
+    let n = shift.len();
+    let weights = &mut weights[..n];
+    for ((row, d_row), &bar) in matrix
+        .chunks_exact(n)
+        .zip(d_matrix.chunks_exact_mut(n))
+        .zip(out_bar)
+    {
+        let scale = bar / softmax_weights(row, shift, weights);
+        for ((d, sb), &w) in d_row
+            .iter_mut()
+            .zip(shift_bar.iter_mut())
+            .zip(weights.iter())
+        {
+            let g = scale * w;
+            *d -= g;
+            *sb -= g;
         }
     }
 }

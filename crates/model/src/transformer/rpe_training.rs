@@ -117,6 +117,20 @@ impl Dims {
     }
 }
 
+/// `count` row-major `(rows, cols)` blocks, block `i` written (in parallel) by
+/// `fill(i, its view)`.
+fn blocks_of(
+    count: usize,
+    [rows, cols]: [usize; 2],
+    fill: impl Fn(usize, MatMut<'_, f32>) + Sync,
+) -> Vec<f32> {
+    let mut out = zeroed(count * rows * cols);
+    out.par_chunks_mut(rows * cols)
+        .enumerate()
+        .for_each(|(i, block)| fill(i, MatMut::from_row_major_slice_mut(block, rows, cols)));
+    out
+}
+
 /// `row = softmax(row)`, shifted by its maximum.
 fn softmax_row(row: &mut [f32]) {
     let max = row.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
@@ -139,32 +153,21 @@ impl FusedOp<6> for RpeAttentionOp {
         let [q, k, v, e, w, _] = views.each_ref().map(HostView::values);
         let (blocks, scale) = (l * h, 1.0 / (c as f32).sqrt());
         // W_p,hᵀ q per (anchor, head) block.
-        let mut projected = zeroed(blocks * n * de);
-        projected
-            .par_chunks_mut(n * de)
-            .enumerate()
-            .for_each(|(block, out)| {
-                let out = MatMut::from_row_major_slice_mut(out, n, de);
-                let weight = dims.weight(w, block % h).transpose();
-                matmul_views(out, dims.head(q, block), weight, false, false);
-            });
+        let projected = blocks_of(blocks, [n, de], |block, out| {
+            let weight = dims.weight(w, block % h).transpose();
+            matmul_views(out, dims.head(q, block), weight, false, false);
+        });
         // The geometric scores per query point: (L·H, d_e) × E[n]ᵀ, laid out (N, L·H, N).
-        let mut geometric = zeroed(n * blocks * n);
-        geometric
-            .par_chunks_mut(blocks * n)
-            .enumerate()
-            .for_each(|(point, out)| {
-                let embedding =
-                    MatRef::from_column_major_slice(&e[point * n * de..][..n * de], de, n);
-                let out = MatMut::from_row_major_slice_mut(out, blocks, n);
-                matmul_views(
-                    out,
-                    dims.at_point(&projected, point, de),
-                    embedding,
-                    false,
-                    false,
-                );
-            });
+        let geometric = blocks_of(n, [blocks, n], |point, out| {
+            let embedding = MatRef::from_column_major_slice(&e[point * n * de..][..n * de], de, n);
+            matmul_views(
+                out,
+                dims.at_point(&projected, point, de),
+                embedding,
+                false,
+                false,
+            );
+        });
         let mut probabilities = zeroed(blocks * n * n);
         probabilities
             .par_chunks_mut(n * n)
@@ -186,16 +189,10 @@ impl FusedOp<6> for RpeAttentionOp {
                     softmax_row(row);
                 }
             });
-        let mut hidden = zeroed(blocks * n * c);
-        hidden
-            .par_chunks_mut(n * c)
-            .enumerate()
-            .for_each(|(block, out)| {
-                let p =
-                    MatRef::from_row_major_slice(&probabilities[block * n * n..][..n * n], n, n);
-                let out = MatMut::from_row_major_slice_mut(out, n, c);
-                matmul_views(out, p, dims.head(v, block), false, false);
-            });
+        let hidden = blocks_of(blocks, [n, c], |block, out| {
+            let p = MatRef::from_row_major_slice(&probabilities[block * n * n..][..n * n], n, n);
+            matmul_views(out, p, dims.head(v, block), false, false);
+        });
         let out = from_host(
             dims.merge_heads(&hidden),
             [l * n, dims.d],
@@ -275,26 +272,16 @@ impl FusedOp<6> for RpeAttentionOp {
                 );
             });
         // Per query point: d(W_p,hᵀ q) = dT E[n], laid out (N, L·H, d_e), and dE[n].
-        let mut d_projected = zeroed(n * blocks * de);
-        let mut de_grad = wanted[3].then(|| zeroed(n * n * de));
-        d_projected
-            .par_chunks_mut(blocks * de)
-            .enumerate()
-            .for_each(|(point, out)| {
-                let embedding = MatRef::from_row_major_slice(&e[point * n * de..][..n * de], n, de);
-                let out = MatMut::from_row_major_slice_mut(out, blocks, de);
-                matmul_views(out, dims.at_point(&dt, point, n), embedding, false, false);
-            });
-        if let Some(de_grad) = &mut de_grad {
-            de_grad
-                .par_chunks_mut(n * de)
-                .enumerate()
-                .for_each(|(point, out)| {
-                    let out = MatMut::from_row_major_slice_mut(out, n, de);
-                    let lhs = dims.at_point(&dt, point, n).transpose();
-                    matmul_views(out, lhs, dims.at_point(projected, point, de), false, false);
-                });
-        }
+        let d_projected = blocks_of(n, [blocks, de], |point, out| {
+            let embedding = MatRef::from_row_major_slice(&e[point * n * de..][..n * de], n, de);
+            matmul_views(out, dims.at_point(&dt, point, n), embedding, false, false);
+        });
+        let de_grad = wanted[3].then(|| {
+            blocks_of(n, [n, de], |point, out| {
+                let lhs = dims.at_point(&dt, point, n).transpose();
+                matmul_views(out, lhs, dims.at_point(projected, point, de), false, false);
+            })
+        });
         // dq += d(W_p,hᵀ q) W_p,hᵀ-side; dW_p,h = Σ_l d(W_p,hᵀ q)ᵀ q.
         let d_projected_block = |block: usize| {
             MatRef::from_row_major_slice_with_stride(&d_projected[block * de..], n, de, blocks * de)
@@ -312,23 +299,13 @@ impl FusedOp<6> for RpeAttentionOp {
                 );
             });
         let dw = wanted[4].then(|| {
-            let mut heads = zeroed(h * de * c);
-            heads
-                .par_chunks_mut(de * c)
-                .enumerate()
-                .for_each(|(hi, out)| {
-                    let mut out = MatMut::from_row_major_slice_mut(out, de, c);
-                    for li in 0..l {
-                        let block = li * h + hi;
-                        matmul_views(
-                            out.as_mut(),
-                            d_projected_block(block).transpose(),
-                            dims.head(q, block),
-                            li > 0,
-                            false,
-                        );
-                    }
-                });
+            let heads = blocks_of(h, [de, c], |hi, mut out| {
+                for li in 0..l {
+                    let block = li * h + hi;
+                    let lhs = d_projected_block(block).transpose();
+                    matmul_views(out.as_mut(), lhs, dims.head(q, block), li > 0, false);
+                }
+            });
             let mut dw = zeroed(de * d);
             for (hi, head) in heads.chunks_exact(de * c).enumerate() {
                 for (row, values) in dw.chunks_exact_mut(d).zip(head.chunks_exact(c)) {
