@@ -292,11 +292,11 @@ impl ModuleVisitor for DrawParameters {
 impl Se3et {
     /// Builds the network with random weights (seed the device RNG for reproducibility).
     ///
-    /// # Errors
-    /// [`ModelError::Config`] if the config is invalid.
-    ///
     /// Every parameter is drawn here, not lazily at its first use as burn would: a draw deferred
     /// to the first forward pass would take whatever the shared device RNG holds by then.
+    ///
+    /// # Errors
+    /// [`ModelError::Config`] if the config is invalid.
     pub fn init(config: &Se3etConfig, device: &Device) -> Result<Self, ModelError> {
         config.validate()?;
         let model = Self {

@@ -560,8 +560,8 @@ impl Trainer {
 
     /// Runs to the budget, or until step `stop_at`, or until `stop` is set (checked after each
     /// step: the current step is finished first). Validates the initial weights of a fresh run
-    /// (step 0, once), then every `validation.every` steps and at the end of the budget, checkpoints every `checkpoint.every` steps and whenever it
-    /// returns.
+    /// (step 0, once), then every `validation.every` steps and at the end of the budget;
+    /// checkpoints every `checkpoint.every` steps and whenever it returns.
     ///
     /// # Errors
     /// The errors of [`Self::train_step`], [`Self::validate`] and [`Self::checkpoint`].
