@@ -2,7 +2,7 @@
 //! `loss_node_correspondences`, `loss_coarse_circle`, `loss_fine_point_matching`), within the
 //! sidecars' tolerances.
 
-use burn::tensor::Device;
+use burn::tensor::{Device, Tensor};
 use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion};
 use se3et_model::loss::{LossConfig, coarse_matching_loss, fine_matching_loss};
 use se3et_model::matching::PatchPairs;
@@ -117,13 +117,18 @@ fn coarse_circle_loss_matches_the_official_fixture() {
         &config,
     )
     .unwrap();
+    assert_matches_output_loss(&fx, &loss, "coarse loss");
+}
+
+/// The fixture's `output.loss` against `loss`, within the fixture's tolerance.
+fn assert_matches_output_loss(fx: &Fixture, loss: &Tensor<1>, what: &str) {
     let (atol, rtol) = fx.tolerance("output.loss");
     assert_close_slice(
-        &tensor_values(&loss),
+        &tensor_values(loss),
         &fx.f32_values("output.loss").0,
         atol,
         rtol,
-        "coarse loss",
+        what,
     );
 }
 
@@ -155,12 +160,5 @@ fn fine_point_matching_loss_matches_the_official_fixture() {
         &config,
     )
     .unwrap();
-    let (atol, rtol) = fx.tolerance("output.loss");
-    assert_close_slice(
-        &tensor_values(&loss),
-        &fx.f32_values("output.loss").0,
-        atol,
-        rtol,
-        "fine loss",
-    );
+    assert_matches_output_loss(&fx, &loss, "fine loss");
 }

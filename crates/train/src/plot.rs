@@ -16,6 +16,35 @@ pub const PLOT_FILE: &str = "curves.png";
 /// Steps in the running mean of the training loss.
 const RUNNING_MEAN_STEPS: usize = 25;
 
+/// One panel: its caption, axes over steps `0..x_max` and `y`, and the step-labelled mesh.
+fn panel<'a, 'b>(
+    area: &'a DrawingArea<BitMapBackend<'b>, plotters::coord::Shift>,
+    caption: &str,
+    y_label_width: u32,
+    (x_max, y): (f64, std::ops::Range<f64>),
+) -> std::result::Result<
+    ChartContext<
+        'a,
+        BitMapBackend<'b>,
+        Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>,
+    >,
+    String,
+> {
+    let mut chart = ChartBuilder::on(area)
+        .caption(caption, ("sans-serif", 24))
+        .margin(12)
+        .x_label_area_size(36)
+        .y_label_area_size(y_label_width)
+        .build_cartesian_2d(0.0..x_max, y)
+        .map_err(|e| e.to_string())?;
+    chart
+        .configure_mesh()
+        .x_desc("step")
+        .draw()
+        .map_err(|e| e.to_string())?;
+    Ok(chart)
+}
+
 static FONT: Once = Once::new();
 
 fn register_font() {
@@ -108,18 +137,7 @@ fn draw_into(
     let mut loss_series: Vec<&Series> = vec![&train];
     loss_series.extend(val.values().map(|s| &s[0]));
     let (lo, hi) = bounds(&loss_series);
-    let mut chart = ChartBuilder::on(&left)
-        .caption("loss", ("sans-serif", 24))
-        .margin(12)
-        .x_label_area_size(36)
-        .y_label_area_size(56)
-        .build_cartesian_2d(0.0..x_max, lo..hi)
-        .map_err(|e| e.to_string())?;
-    chart
-        .configure_mesh()
-        .x_desc("step")
-        .draw()
-        .map_err(|e| e.to_string())?;
+    let mut chart = panel(&left, "loss", 56, (x_max, lo..hi))?;
     chart
         .draw_series(LineSeries::new(train.iter().copied(), BLUE.mix(0.25)))
         .map_err(|e| e.to_string())?
@@ -146,18 +164,7 @@ fn draw_into(
         .draw()
         .map_err(|e| e.to_string())?;
 
-    let mut chart = ChartBuilder::on(&right)
-        .caption("validation", ("sans-serif", 24))
-        .margin(12)
-        .x_label_area_size(36)
-        .y_label_area_size(48)
-        .build_cartesian_2d(0.0..x_max, 0.0..1.0)
-        .map_err(|e| e.to_string())?;
-    chart
-        .configure_mesh()
-        .x_desc("step")
-        .draw()
-        .map_err(|e| e.to_string())?;
+    let mut chart = panel(&right, "validation", 48, (x_max, 0.0..1.0))?;
     let colors = [BLUE, GREEN, RED, BLACK];
     for (set, s) in &val {
         let dim = if *set == "synthetic" { 1.0 } else { 0.45 };
