@@ -66,6 +66,46 @@ impl std::str::FromStr for InputScale {
     }
 }
 
+/// An estimator of the final pose from the network's fine correspondences (reference §5
+/// step 6) of the learned method. Written `lgr` or `ransac-N` (`N` ≥ 3, the official
+/// `--method=ransac --num_corr=N`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PoseChoice {
+    /// Local-to-global registration (the official default).
+    Lgr,
+    /// Correspondence RANSAC on this many highest-scoring correspondences.
+    Ransac(usize),
+}
+
+impl std::fmt::Display for PoseChoice {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Lgr => write!(f, "lgr"),
+            Self::Ransac(n) => write!(f, "ransac-{n}"),
+        }
+    }
+}
+
+impl std::str::FromStr for PoseChoice {
+    type Err = String;
+
+    fn from_str(text: &str) -> Result<Self, Self::Err> {
+        let bad = || format!("pose estimator `{text}`: expected `lgr` or `ransac-N` with N >= 3");
+        if text == "lgr" {
+            return Ok(Self::Lgr);
+        }
+        let n: usize = text
+            .strip_prefix("ransac-")
+            .ok_or_else(bad)?
+            .parse()
+            .map_err(|_| bad())?;
+        if n < 3 {
+            return Err(bad());
+        }
+        Ok(Self::Ransac(n))
+    }
+}
+
 /// Options of [`register`].
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
@@ -170,4 +210,34 @@ pub fn load_fragment(
         }
     }
     Ok(None)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pose_choices_round_trip_through_their_names_and_malformed_names_are_refused() {
+        for choice in [
+            PoseChoice::Lgr,
+            PoseChoice::Ransac(3),
+            PoseChoice::Ransac(5000),
+        ] {
+            assert_eq!(choice.to_string().parse::<PoseChoice>(), Ok(choice));
+        }
+        assert_eq!("ransac-250".parse(), Ok(PoseChoice::Ransac(250)));
+        for bad in [
+            "",
+            "LGR",
+            "ransac",
+            "ransac-",
+            "ransac-2",
+            "ransac-x",
+            "ransac--5",
+            "ransac-5 ",
+        ] {
+            let message = bad.parse::<PoseChoice>().unwrap_err();
+            assert!(message.contains("ransac-N"), "{bad:?}: {message}");
+        }
+    }
 }

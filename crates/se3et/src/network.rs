@@ -6,17 +6,18 @@ use std::time::Instant;
 
 use anyhow::Context;
 use se3et_cloud::PointCloud;
-use se3et_cloud::neighbors::KdTree;
 use se3et_cloud::voxel::{VoxelMode, voxel_subsample_points};
 use se3et_model::burn::tensor::Device;
-use se3et_model::config::Se3etConfig;
+use se3et_model::config::{PoseEstimator, PoseSection, Se3etConfig};
+use se3et_model::matching::ransac::ransac_on_top_correspondences;
 pub use se3et_model::peak_memory_bytes;
 use se3et_model::se3et::{Se3et, Se3etInput, StackedPyramid};
 use se3et_model::test_util::tensor_values;
 use se3et_registration::pipeline::{CorrespondencePoints, RegistrationResult, VoxelSource};
+use se3et_registration::plausibility::{PlausibilityConfig, check_plausibility};
 use se3et_registration::scale::{AutoVoxelConfig, measure_cloud};
 
-use crate::InputScale;
+use crate::{InputScale, PoseChoice};
 
 /// How [`register_se3et`] obtains and runs the model.
 #[derive(Debug, Clone, PartialEq)]
@@ -125,36 +126,6 @@ fn network_input(
         .with_context(|| format!("voxelising the {what} cloud"))
 }
 
-/// Share of `src` points with a `ref_` point within `radius_m` under `ref_from_src`, and the RMSE
-/// of those distances.
-fn fitness(
-    ref_points: &[[f32; 3]],
-    src_points: &[[f32; 3]],
-    ref_from_src: &nalgebra::Isometry3<f64>,
-    radius_m: f32,
-) -> anyhow::Result<(f64, f64)> {
-    let tree = KdTree::new(ref_points)?;
-    let aligned = se3et_geometry::se3::transform_points(ref_from_src, src_points);
-    let mut sum_sq = 0.0f64;
-    let mut count = 0usize;
-    for p in &aligned {
-        if let Some(n) = tree.nearest(p) {
-            let d = f64::from(n.distance_sq).sqrt();
-            if d < f64::from(radius_m) {
-                sum_sq += d * d;
-                count += 1;
-            }
-        }
-    }
-    let fit = count as f64 / aligned.len().max(1) as f64;
-    let rmse = if count > 0 {
-        (sum_sq / count as f64).sqrt()
-    } else {
-        0.0
-    };
-    Ok((fit, rmse))
-}
-
 /// Registers `src` onto `ref_` with the SE3ET network (reference §5: LGR or RANSAC as the config
 /// says), loading the model of `options` first.
 ///
@@ -166,21 +137,49 @@ pub fn register_se3et(
     src: &PointCloud,
     options: &NetworkOptions,
 ) -> anyhow::Result<RegistrationResult> {
-    let total = Instant::now();
+    let mut results = register_se3et_poses(ref_, src, options, None)?;
+    Ok(results.remove(0))
+}
+
+/// [`register_se3et`] with one result per estimator of `poses` ([`register_with_model_poses`]),
+/// or the config's estimator alone when `poses` is `None`; each result's `timings_ms` has the
+/// model's `load` and a `total` that includes it.
+///
+/// # Errors
+/// As [`register_se3et`] and [`register_with_model_poses`].
+pub fn register_se3et_poses(
+    ref_: &PointCloud,
+    src: &PointCloud,
+    options: &NetworkOptions,
+    poses: Option<&[PoseChoice]>,
+) -> anyhow::Result<Vec<RegistrationResult>> {
     let device = se3et_model::default_device();
     let start = Instant::now();
     let model = load_model(options, &device)?;
     let load_ms = start.elapsed().as_secs_f64() * 1e3;
-    let mut result = register_with_model(&model, &device, ref_, src, options)?;
-    result.timings_ms.insert("load".to_string(), load_ms);
-    result
-        .timings_ms
-        .insert("total".to_string(), total.elapsed().as_secs_f64() * 1e3);
-    Ok(result)
+    let config_choice = [PoseChoice::of_config(&model.config().pose)];
+    let poses = poses.unwrap_or(&config_choice);
+    let mut results = register_with_model_poses(&model, &device, ref_, src, options, poses)?;
+    for result in &mut results {
+        result.timings_ms.insert("load".to_string(), load_ms);
+        *result.timings_ms.entry("total".to_string()).or_default() += load_ms;
+    }
+    Ok(results)
+}
+
+impl PoseChoice {
+    /// The estimator a model config selects (`pose.estimator`, `pose.ransac_num_correspondences`).
+    pub fn of_config(pose: &PoseSection) -> Self {
+        match pose.estimator {
+            PoseEstimator::Lgr => Self::Lgr,
+            PoseEstimator::Ransac => Self::Ransac(pose.ransac_num_correspondences),
+        }
+    }
 }
 
 /// [`register_se3et`] with a model already loaded (by [`load_model`] with the same `options`),
 /// so that many pairs share one load; `timings_ms` has no `load`, and `total` is this call's.
+/// The pose is the model config's estimator.
 ///
 /// # Errors
 /// Clouds too small for the pyramid, or no correspondence surviving fine matching.
@@ -191,6 +190,33 @@ pub fn register_with_model(
     src: &PointCloud,
     options: &NetworkOptions,
 ) -> anyhow::Result<RegistrationResult> {
+    let choice = PoseChoice::of_config(&model.config().pose);
+    let mut results = register_with_model_poses(model, device, ref_, src, options, &[choice])?;
+    Ok(results.remove(0))
+}
+
+/// One network forward, then one result per estimator of `poses` on its fine correspondences
+/// (in that order): the official sweep of LGR and RANSAC on the top-N correspondences, without
+/// running the network again. Each result's `timings_ms.pose` is its estimator's, and `total`
+/// the forward's plus that.
+///
+/// `reliable` is the FPFH pipeline's rule applied to the estimate: at least 3 correspondences
+/// agree with it, LGR did not fall back to a fit on all correspondences, and it passes the
+/// plausibility checks on the clouds as given ([`check_plausibility`]: inliers, RMSE, overlap
+/// coverage, no degenerate overlap).
+///
+/// # Errors
+/// Clouds too small for the pyramid, no correspondence surviving fine matching, or RANSAC with
+/// fewer than 3 correspondences.
+pub fn register_with_model_poses(
+    model: &Se3et,
+    device: &Device,
+    ref_: &PointCloud,
+    src: &PointCloud,
+    options: &NetworkOptions,
+    poses: &[PoseChoice],
+) -> anyhow::Result<Vec<RegistrationResult>> {
+    anyhow::ensure!(!poses.is_empty(), "no pose estimator given");
     let total = Instant::now();
     let config = model.config().clone();
     let factor = input_scale_factor(ref_, src, config.backbone.init_voxel_size, options.scale)?;
@@ -200,93 +226,135 @@ pub fn register_with_model(
     let output = model
         .forward(
             Se3etInput::Clouds {
-                ref_points: ref_points.clone(),
-                src_points: src_points.clone(),
+                ref_points,
+                src_points,
             },
             device,
         )
         .context("SE3ET forward")?;
+    let forward_ms = total.elapsed().as_secs_f64() * 1e3;
+    let sample = AutoVoxelConfig::default().sample_points;
+    let spacing = measure_cloud(&ref_.points, sample, "ref cloud")?
+        .spacing_m
+        .max(measure_cloud(&src.points, sample, "src cloud")?.spacing_m);
 
     let correspondences = &output.correspondences;
     let radius = config.fine_matching.acceptance_radius;
     let num_correspondences = correspondences.scores.len();
-    let num_inliers = correspondences
-        .ref_points
-        .iter()
-        .zip(&correspondences.src_points)
-        .filter(|(r, s)| {
-            let a = se3et_geometry::se3::transform_point(&output.ref_from_src, s);
-            se3et_cloud::neighbors::squared_distance(r, &a) < radius * radius
-        })
-        .count();
-    let inlier_ratio = num_inliers as f64 / num_correspondences.max(1) as f64;
-    let (fit, inlier_rmse_m) = fitness(&ref_points, &src_points, &output.ref_from_src, radius)?;
-
-    let mut warnings = Vec::new();
-    if factor != 1.0 {
-        warnings.push(format!(
-            "input scaled by {factor} to the model's scale (first voxel {} m); the pose is mapped \
-             back",
-            config.backbone.init_voxel_size
-        ));
-    }
-    if options.random_init {
-        warnings.push(format!(
-            "random weights (--random-init, seed {}): the estimate is meaningless",
-            options.seed
-        ));
-    }
-    if correspondences.used_fallback {
-        warnings.push(
-            "no patch pair had 3 fine correspondences: LGR started from a fit on all of them"
-                .into(),
-        );
-    }
-    if num_inliers < 3 {
-        warnings.push(format!(
-            "only {num_inliers} correspondences agree with the estimate"
-        ));
-    }
-
-    let mut timings_ms = std::collections::BTreeMap::new();
-    if options.profile {
-        for stage in ["pyramid", "backbone", "transformer", "matching", "pose"] {
-            if let Some(&ms) = output.timings_ms.get(stage) {
-                timings_ms.insert(stage.to_string(), ms);
-            }
-        }
-        if let Some(bytes) = peak_memory_bytes() {
-            // Not a time: the process's peak resident memory, in bytes.
-            timings_ms.insert("peak_memory_bytes".to_string(), bytes as f64);
-        }
-    } else if let Some(&ms) = output.timings_ms.get("total") {
-        timings_ms.insert("network".to_string(), ms);
-    }
-    timings_ms.insert("total".to_string(), total.elapsed().as_secs_f64() * 1e3);
-
-    // p_ref f = R (p_src f) + t, so in the input's units p_ref = R p_src + t / f.
-    let mut ref_from_src = output.ref_from_src;
-    ref_from_src.translation.vector /= factor;
+    let config_choice = PoseChoice::of_config(&config.pose);
     let unscale = |points: &[[f32; 3]]| scaled(points, 1.0 / factor);
-    Ok(RegistrationResult {
-        ref_from_src,
-        method: "se3et".to_string(),
-        num_correspondences,
-        inlier_ratio,
-        timings_ms,
-        reliable: !options.random_init && num_inliers >= 3 && !correspondences.used_fallback,
-        warnings,
-        fitness: fit,
-        inlier_rmse_m: inlier_rmse_m / factor,
-        voxel_size_m: config.backbone.init_voxel_size / factor,
-        voxel_size_source: VoxelSource::Model,
-        scale_factor: factor,
-        plausibility: None,
-        correspondences: Some(CorrespondencePoints {
-            ref_points: unscale(&correspondences.ref_points),
-            src_points: unscale(&correspondences.src_points),
-        }),
-    })
+    let mut results = Vec::with_capacity(poses.len());
+    for &choice in poses {
+        let start = Instant::now();
+        // The forward already ran the config's estimator, and always LGR.
+        let scaled_pose = match choice {
+            PoseChoice::Lgr => correspondences.ref_from_src,
+            _ if choice == config_choice => output.ref_from_src,
+            PoseChoice::Ransac(n) => ransac_on_top_correspondences(
+                correspondences,
+                &PoseSection {
+                    estimator: PoseEstimator::Ransac,
+                    ransac_num_correspondences: n,
+                    ..config.pose.clone()
+                },
+            )
+            .with_context(|| format!("pose by {choice}"))?,
+        };
+        let pose_ms = if choice == config_choice {
+            output.timings_ms.get("pose").copied().unwrap_or(0.0)
+        } else {
+            start.elapsed().as_secs_f64() * 1e3
+        };
+        let num_inliers = correspondences
+            .ref_points
+            .iter()
+            .zip(&correspondences.src_points)
+            .filter(|(r, s)| {
+                let a = se3et_geometry::se3::transform_point(&scaled_pose, s);
+                se3et_cloud::neighbors::squared_distance(r, &a) < radius * radius
+            })
+            .count();
+        let inlier_ratio = num_inliers as f64 / num_correspondences.max(1) as f64;
+        // p_ref f = R (p_src f) + t, so in the input's units p_ref = R p_src + t / f.
+        let mut ref_from_src = scaled_pose;
+        ref_from_src.translation.vector /= factor;
+        let plausibility = check_plausibility(
+            &ref_.points,
+            &src.points,
+            &ref_from_src,
+            spacing,
+            &PlausibilityConfig::default(),
+        )?;
+
+        let mut warnings = Vec::new();
+        if factor != 1.0 {
+            warnings.push(format!(
+                "input scaled by {factor} to the model's scale (first voxel {} m); the pose is \
+                 mapped back",
+                config.backbone.init_voxel_size
+            ));
+        }
+        if options.random_init {
+            warnings.push(format!(
+                "random weights (--random-init, seed {}): the estimate is meaningless",
+                options.seed
+            ));
+        }
+        let fell_back = choice == PoseChoice::Lgr && correspondences.used_fallback;
+        if fell_back {
+            warnings.push(
+                "no patch pair had 3 fine correspondences: LGR started from a fit on all of them"
+                    .into(),
+            );
+        }
+        if num_inliers < 3 {
+            warnings.push(format!(
+                "only {num_inliers} correspondences agree with the estimate"
+            ));
+        }
+        warnings.extend(plausibility.failures.iter().cloned());
+
+        let mut timings_ms = std::collections::BTreeMap::new();
+        if options.profile {
+            for stage in ["pyramid", "backbone", "transformer", "matching"] {
+                if let Some(&ms) = output.timings_ms.get(stage) {
+                    timings_ms.insert(stage.to_string(), ms);
+                }
+            }
+            timings_ms.insert("pose".to_string(), pose_ms);
+            if let Some(bytes) = peak_memory_bytes() {
+                // Not a time: the process's peak resident memory, in bytes.
+                timings_ms.insert("peak_memory_bytes".to_string(), bytes as f64);
+            }
+        } else if let Some(&ms) = output.timings_ms.get("total") {
+            timings_ms.insert("network".to_string(), ms);
+        }
+        timings_ms.insert("total".to_string(), forward_ms + pose_ms);
+
+        results.push(RegistrationResult {
+            ref_from_src,
+            method: "se3et".to_string(),
+            num_correspondences,
+            inlier_ratio,
+            timings_ms,
+            reliable: !options.random_init
+                && num_inliers >= 3
+                && !fell_back
+                && plausibility.passed(),
+            warnings,
+            fitness: plausibility.fitness,
+            inlier_rmse_m: plausibility.inlier_rmse_m,
+            voxel_size_m: config.backbone.init_voxel_size / factor,
+            voxel_size_source: VoxelSource::Model,
+            scale_factor: factor,
+            plausibility: Some(plausibility),
+            correspondences: Some(CorrespondencePoints {
+                ref_points: unscale(&correspondences.ref_points),
+                src_points: unscale(&correspondences.src_points),
+            }),
+        });
+    }
+    Ok(results)
 }
 
 /// Per-point features of one cloud from the model's backbone.
@@ -475,5 +543,46 @@ mod tests {
             ..tiny_options()
         };
         assert!(register_se3et(&cloud, &cloud, &missing).is_err());
+    }
+
+    #[test]
+    fn one_forward_serves_every_pose_estimator_and_lgr_equals_the_plain_run() {
+        let _turn = DEVICE_RNG
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        let ref_ = demo_crop("ref.npy", 1500);
+        let src = demo_crop("src.npy", 1500);
+        let options = tiny_options();
+        let device = se3et_model::default_device();
+        let model = load_model(&options, &device).unwrap();
+        let plain = register_with_model(&model, &device, &ref_, &src, &options).unwrap();
+        let poses = [
+            PoseChoice::Ransac(50),
+            PoseChoice::Lgr,
+            PoseChoice::Ransac(5000),
+        ];
+        let results =
+            register_with_model_poses(&model, &device, &ref_, &src, &options, &poses).unwrap();
+        assert_eq!(results.len(), 3);
+        assert_eq!(results[1].ref_from_src, plain.ref_from_src);
+        assert_eq!(results[1].inlier_ratio, plain.inlier_ratio);
+        for r in &results {
+            assert!(!r.reliable, "random weights are never reliable");
+            assert!(r.plausibility.is_some());
+            assert!(r.timings_ms.contains_key("pose"));
+            assert_eq!(r.num_correspondences, plain.num_correspondences);
+        }
+        // The top 50 is a strict subset of the correspondences.
+        assert!(
+            plain.num_correspondences > 50,
+            "{}",
+            plain.num_correspondences
+        );
+        let again =
+            register_with_model_poses(&model, &device, &ref_, &src, &options, &poses).unwrap();
+        for (a, b) in results.iter().zip(&again) {
+            assert_eq!(a.ref_from_src, b.ref_from_src, "seeded RANSAC repeats");
+        }
+        assert!(register_with_model_poses(&model, &device, &ref_, &src, &options, &[]).is_err());
     }
 }

@@ -274,6 +274,97 @@ fn register_with_the_network_and_random_weights_says_so_and_writes_the_profile()
     }
 }
 
+#[cfg(feature = "network")]
+#[test]
+fn eval_with_poses_reports_each_estimator_from_one_forward_and_refuses_them_for_fpfh() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene = dir.path().join("fragments/demo-scene");
+    std::fs::create_dir_all(&scene).unwrap();
+    std::fs::copy(demo("ref.npy"), scene.join("cloud_bin_0.npy")).unwrap();
+    std::fs::copy(demo("src.npy"), scene.join("cloud_bin_6.npy")).unwrap();
+    let gt = std::fs::read_to_string(demo("ref_from_src.txt")).unwrap();
+    let gt: Vec<&str> = gt.split_whitespace().collect();
+    let header = (0..16)
+        .map(|k| format!("t{}{}", k / 4, k % 4))
+        .collect::<Vec<_>>()
+        .join(",");
+    let pairs = dir.path().join("pairs.csv");
+    std::fs::write(
+        &pairs,
+        format!(
+            "scene,ref_id,src_id,benchmark,{header}\ndemo-scene,0,6,3DMatch,{}\n",
+            gt.join(",")
+        ),
+    )
+    .unwrap();
+    let fragments = dir.path().join("fragments");
+    let config = workspace().join("configs/tiny.toml");
+    let out = dir.path().join("out");
+    let eval = |method: &str, poses: &str| {
+        se3et(&[
+            "eval",
+            "--pairs",
+            pairs.to_str().unwrap(),
+            "--fragments",
+            fragments.to_str().unwrap(),
+            "--method",
+            method,
+            "--config",
+            config.to_str().unwrap(),
+            "--random-init",
+            "--poses",
+            poses,
+            "--output",
+            out.to_str().unwrap(),
+        ])
+    };
+    let (ok, stdout, stderr) = eval("se3et", "ransac-500,lgr");
+    assert!(ok, "{stderr}");
+    let ransac_at = stdout.find("### pose by `ransac-500`").expect(&stdout);
+    let lgr_at = stdout.find("### pose by `lgr`").expect(&stdout);
+    assert!(ransac_at < lgr_at, "blocks in the order given: {stdout}");
+    assert_eq!(stdout.matches("Reliable flag:").count(), 2, "{stdout}");
+    let trials: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("pairs.json")).unwrap()).unwrap();
+    let trials = trials.as_array().unwrap();
+    assert_eq!(trials.len(), 2);
+    assert_eq!(trials[0]["pose"], "ransac-500");
+    assert_eq!(trials[1]["pose"], "lgr");
+    for t in trials {
+        assert_eq!(t["trial"], 0);
+        assert!(t["error"].is_null(), "{t}");
+        assert_eq!(t["num_correspondences"], trials[0]["num_correspondences"]);
+    }
+    let csv = std::fs::read_to_string(out.join("pairs.csv")).unwrap();
+    assert!(csv.lines().nth(2).unwrap().contains(",0,lgr,"), "{csv}");
+
+    // The sweep's LGR entry is the plain run's estimate, bit for bit.
+    let json = dir.path().join("plain.json");
+    let (ok, _, stderr) = se3et(&[
+        "register",
+        scene.join("cloud_bin_0.npy").to_str().unwrap(),
+        scene.join("cloud_bin_6.npy").to_str().unwrap(),
+        "--method",
+        "se3et",
+        "--config",
+        config.to_str().unwrap(),
+        "--random-init",
+        "--seed",
+        &trials[1]["seed"].to_string(),
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    assert!(ok, "{stderr}");
+    let plain: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(plain["ref_from_src"], trials[1]["est_ref_from_src"]);
+
+    let (ok, _, stderr) = eval("fpfh", "lgr");
+    assert!(!ok && stderr.contains("needs --method se3et"), "{stderr}");
+    let (ok, _, stderr) = eval("se3et", "lgr,ransac-2");
+    assert!(!ok && stderr.contains("ransac-N"), "{stderr}");
+}
+
 /// `(RRE, RTE, voxel)` of `se3et register` with default flags on `ref`, `src` and `gt`.
 fn register_default(dir: &Path, ref_: &Path, src: &Path, gt: &Path) -> (f64, f64, f64) {
     let json = dir.join("result.json");

@@ -26,9 +26,9 @@ use se3et::registration::metrics::{
 };
 use se3et::registration::pipeline::matrix_rows;
 use se3et::registration::plausibility::Plausibility;
-use se3et::{PointCloud, VoxelSize, load_fragment, trial_seed};
+use se3et::{PointCloud, PoseChoice, VoxelSize, load_fragment, trial_seed};
 
-use super::register::{MethodArgs, transform_cloud};
+use super::register::{MethodArg, MethodArgs, transform_cloud};
 
 /// A trial succeeds when RRE is below this (degrees) ...
 const SUCCESS_RRE_DEG: f64 = 15.0;
@@ -79,6 +79,11 @@ pub struct Args {
     /// At most this many pairs (after the scene filter).
     #[arg(long)]
     pub limit: Option<usize>,
+    /// (--method se3et) pose estimators to compare on each trial's one network forward,
+    /// comma-separated: `lgr`, `ransac-N` (RANSAC on the N highest-scoring correspondences,
+    /// e.g. `lgr,ransac-5000,ransac-1000`); default: the model config's estimator alone.
+    #[arg(long, value_delimiter = ',')]
+    pub poses: Vec<PoseChoice>,
     /// Output directory for results.md, pairs.csv, pairs.json and report.html (+ images/).
     #[arg(long, default_value = "eval-output")]
     pub output: PathBuf,
@@ -100,6 +105,8 @@ pub struct TrialRecord {
     pub src_id: usize,
     /// Trial number (0 = as given or `--rotated`; 1.. = extra src rotations).
     pub trial: usize,
+    /// The learned method's pose estimator (`lgr`, `ransac-N`) with `--poses`, else null.
+    pub pose: Option<String>,
     /// Seed of the trial's rotations and of the method.
     pub seed: u64,
     /// Rotation applied to the ref cloud (row-major).
@@ -181,6 +188,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         pairs.truncate(limit);
     }
     anyhow::ensure!(!pairs.is_empty(), "no pairs selected");
+    anyhow::ensure!(
+        args.poses.is_empty() || args.method.method == MethodArg::Se3et,
+        "--poses chooses among the learned method's estimators: it needs --method se3et"
+    );
 
     let mut available = Vec::new();
     let mut num_skipped = 0usize;
@@ -224,7 +235,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 "{} {}-{} #{trial}",
                 pair.scene, pair.ref_id, pair.src_id
             ));
-            records.push(run_trial(&args, pair, ref_cloud, src_cloud, trial));
+            records.extend(run_trial(&args, pair, ref_cloud, src_cloud, trial));
             progress.inc(1);
         }
     }
@@ -240,7 +251,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     write("results.md", table.clone())?;
     write("pairs.csv", csv_text(&records))?;
     write("pairs.json", serde_json::to_string_pretty(&records)? + "\n")?;
-    super::report::write(&args.output, &records, &available, &table)?;
+    // The pictures show the first pose estimator's results.
+    let first_pose: Vec<TrialRecord> = records
+        .iter()
+        .filter(|r| r.pose == records[0].pose)
+        .cloned()
+        .collect();
+    super::report::write(&args.output, &first_pose, &available, &table)?;
     let mut out = std::io::stdout().lock();
     write!(out, "{table}")?;
     writeln!(out, "per-trial results in {}", args.output.display())?;
@@ -253,7 +270,7 @@ fn run_trial(
     ref_cloud: &PointCloud,
     src_cloud: &PointCloud,
     trial: usize,
-) -> TrialRecord {
+) -> Vec<TrialRecord> {
     let base = args.method.seed;
     let seed = trial_seed(base, &pair.scene, pair.ref_id, pair.src_id, trial, "method");
     let draw = |role| {
@@ -286,14 +303,18 @@ fn run_trial(
         * src_rotation.inverse().to_homogeneous();
     let ref_moved = transform_cloud(ref_cloud, &ref_iso);
     let src_moved = transform_cloud(src_cloud, &src_iso);
-    let outcome = args.method.register(&ref_moved, &src_moved, seed);
-    let mut record = TrialRecord {
+    let poses = (!args.poses.is_empty()).then_some(args.poses.as_slice());
+    let outcomes = args
+        .method
+        .register_poses(&ref_moved, &src_moved, seed, poses);
+    let blank = TrialRecord {
         benchmark: label_of(pair, args),
         scene: pair.scene.clone(),
         ref_id: pair.ref_id,
         src_id: pair.src_id,
         trial,
         seed,
+        pose: None,
         ref_rotation: rotation_rows(&ref_rotation),
         src_rotation: rotation_rows(&src_rotation),
         gt_ref_from_src: matrix_rows(&gt),
@@ -311,30 +332,58 @@ fn run_trial(
         warnings: Vec::new(),
         plausibility: None,
     };
-    match outcome {
-        Ok(result) => {
-            let est = result.ref_from_src;
-            record.est_ref_from_src = matrix_rows(&est);
-            record.rre_deg = rre_deg(&est, &gt);
-            record.rte_m = rte_m(&est, &gt);
-            record.success = record.rre_deg < SUCCESS_RRE_DEG && record.rte_m < SUCCESS_RTE_M;
-            record.inlier_ratio = result.correspondences.as_ref().map_or(0.0, |c| {
-                inlier_ratio(&c.ref_points, &c.src_points, &gt, INLIER_RADIUS_3DMATCH_M)
-            });
-            record.covariance_error = pair
-                .information
-                .as_ref()
-                .map(|info| covariance_error(&est, &gt_matrix, info));
-            record.reliable = result.reliable;
-            record.num_correspondences = result.num_correspondences;
-            record.time_ms = result.timings_ms.get("total").copied().unwrap_or(f64::NAN);
-            record.voxel_size_m = Some(result.voxel_size_m);
-            record.warnings = result.warnings;
-            record.plausibility = result.plausibility;
-        }
-        Err(e) => record.error = Some(format!("{e:#}")),
-    }
-    record
+    let labels: Vec<Option<String>> = match poses {
+        Some(poses) => poses.iter().map(|p| Some(p.to_string())).collect(),
+        None => vec![None],
+    };
+    let results = match outcomes {
+        Ok(results) => results.into_iter().map(Ok).collect(),
+        Err(e) => vec![Err(format!("{e:#}")); labels.len()],
+    };
+    labels
+        .into_iter()
+        .zip(results)
+        .map(|(pose, outcome)| {
+            let mut record = TrialRecord {
+                pose,
+                ..blank.clone()
+            };
+            match outcome {
+                Ok(result) => fill_record(&mut record, result, pair, &gt, &gt_matrix),
+                Err(e) => record.error = Some(e),
+            }
+            record
+        })
+        .collect()
+}
+
+/// `record`'s estimate, metrics and diagnostics from the method's `result` on a pair with
+/// ground truth `gt` (`gt_matrix` as a matrix, for the gt.info covariance error).
+fn fill_record(
+    record: &mut TrialRecord,
+    result: se3et::RegistrationResult,
+    pair: &GroundTruthPair,
+    gt: &Isometry3<f64>,
+    gt_matrix: &nalgebra::Matrix4<f64>,
+) {
+    let est = result.ref_from_src;
+    record.est_ref_from_src = matrix_rows(&est);
+    record.rre_deg = rre_deg(&est, gt);
+    record.rte_m = rte_m(&est, gt);
+    record.success = record.rre_deg < SUCCESS_RRE_DEG && record.rte_m < SUCCESS_RTE_M;
+    record.inlier_ratio = result.correspondences.as_ref().map_or(0.0, |c| {
+        inlier_ratio(&c.ref_points, &c.src_points, gt, INLIER_RADIUS_3DMATCH_M)
+    });
+    record.covariance_error = pair
+        .information
+        .as_ref()
+        .map(|info| covariance_error(&est, gt_matrix, info));
+    record.reliable = result.reliable;
+    record.num_correspondences = result.num_correspondences;
+    record.time_ms = result.timings_ms.get("total").copied().unwrap_or(f64::NAN);
+    record.voxel_size_m = Some(result.voxel_size_m);
+    record.warnings = result.warnings;
+    record.plausibility = result.plausibility;
 }
 
 fn mean(values: impl Iterator<Item = f64>) -> f64 {
@@ -433,6 +482,32 @@ fn markdown_table(records: &[TrialRecord], args: &Args, num_skipped: usize) -> S
         "method `{:?}`, voxel {voxel}, seed {}, protocol: {protocol}; {num_skipped} pairs skipped (fragments absent)\n",
         args.method.method, args.method.seed
     );
+    // One block per pose estimator, in the order of --poses.
+    let mut poses: Vec<(Option<&str>, Vec<&TrialRecord>)> = Vec::new();
+    for r in records {
+        let pose = r.pose.as_deref();
+        match poses.iter_mut().find(|(p, _)| *p == pose) {
+            Some((_, recs)) => recs.push(r),
+            None => poses.push((pose, vec![r])),
+        }
+    }
+    for (pose, recs) in &poses {
+        if let Some(pose) = pose {
+            let _ = writeln!(s, "### pose by `{pose}`\n");
+        }
+        pose_block(&mut s, recs, args.rotations > 0);
+    }
+    s.push_str(
+        "\nRRE/RTE are over successful trials; RR (gt.info) uses the 3DMatch covariance criterion on non-consecutive pairs \
+         (with rotations the gt.info covariance stays in the unrotated frame, as in the reference); IR at 0.1 m, FMR at IR ≥ 5 %.\n",
+    );
+    s
+}
+
+/// The table of one pose estimator's `records`: per benchmark, one row per scene and a
+/// scene-averaged row, with `protocols` the original (trial 0) and rotated (trials 1..) rows
+/// apart; then how well its `reliable` flag sorts correct from wrong results.
+fn pose_block(s: &mut String, records: &[&TrialRecord], protocols: bool) {
     s.push_str(
         "| benchmark / scene | scenes | successes | success % (RRE<15°, RTE<0.3 m) | RR % (gt.info) | RRE ° | RTE m | IR % | FMR % | time ms | errors |\n",
     );
@@ -454,10 +529,23 @@ fn markdown_table(records: &[TrialRecord], args: &Args, num_skipped: usize) -> S
             recs,
             true,
         ));
+        if protocols {
+            let (original, rotated): (Vec<&TrialRecord>, Vec<&TrialRecord>) =
+                recs.iter().partition(|r| r.trial == 0);
+            s.push_str(&table_row(
+                &format!("{benchmark}, original (trial 0)"),
+                &original,
+                true,
+            ));
+            s.push_str(&table_row(
+                &format!("{benchmark}, rotated (trials 1..)"),
+                &rotated,
+                true,
+            ));
+        }
     }
     if benchmarks.len() > 1 {
-        let all: Vec<&TrialRecord> = records.iter().collect();
-        s.push_str(&table_row("**all** (scene mean)", &all, true));
+        s.push_str(&table_row("**all** (scene mean)", records, true));
     }
     let flagged = records.iter().filter(|r| r.reliable).count();
     let correct = records.iter().filter(|r| r.success).count();
@@ -466,20 +554,15 @@ fn markdown_table(records: &[TrialRecord], args: &Args, num_skipped: usize) -> S
     let _ = writeln!(
         s,
         "\nReliable flag: {flagged} trials flagged reliable, {both} of them correct (precision {} %); \
-         {correct} correct, {both} of them flagged reliable ({} %).",
+         {correct} correct, {both} of them flagged reliable ({} %).\n",
         share(both, flagged),
         share(both, correct)
     );
-    s.push_str(
-        "\nRRE/RTE are over successful trials; RR (gt.info) uses the 3DMatch covariance criterion on non-consecutive pairs \
-         (with rotations the gt.info covariance stays in the unrotated frame, as in the reference); IR at 0.1 m, FMR at IR ≥ 5 %.\n",
-    );
-    s
 }
 
 fn csv_text(records: &[TrialRecord]) -> String {
     let mut s = String::from(
-        "benchmark,scene,ref_id,src_id,trial,seed,success,rre_deg,rte_m,inlier_ratio,covariance_error,reliable,num_correspondences,time_ms,error",
+        "benchmark,scene,ref_id,src_id,trial,pose,seed,success,rre_deg,rte_m,inlier_ratio,covariance_error,reliable,num_correspondences,time_ms,error",
     );
     for i in 0..3 {
         for j in 0..3 {
@@ -500,12 +583,13 @@ fn csv_text(records: &[TrialRecord]) -> String {
     for r in records {
         let _ = write!(
             s,
-            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
             r.benchmark,
             r.scene,
             r.ref_id,
             r.src_id,
             r.trial,
+            r.pose.as_deref().unwrap_or(""),
             r.seed,
             r.success,
             r.rre_deg,

@@ -8,8 +8,8 @@ use anyhow::Context;
 use nalgebra::{Isometry3, Matrix4};
 use se3et::registration::metrics::{rre_deg, rte_m};
 use se3et::{
-    FpfhPipelineConfig, InputScale, Method, PointCloud, RegisterOptions, RegistrationResult,
-    VoxelSize,
+    FpfhPipelineConfig, InputScale, Method, PointCloud, PoseChoice, RegisterOptions,
+    RegistrationResult, VoxelSize,
 };
 
 /// Registration methods on the command line.
@@ -69,8 +69,6 @@ impl MethodArgs {
 
     /// Registers `src` onto `ref_` with the selected method; `seed` overrides `--seed`.
     ///
-    /// This is the one method dispatch of the command line.
-    ///
     /// # Errors
     /// When the method fails or is not available.
     pub fn register(
@@ -79,8 +77,30 @@ impl MethodArgs {
         src: &PointCloud,
         seed: u64,
     ) -> anyhow::Result<RegistrationResult> {
+        Ok(self.register_poses(ref_, src, seed, None)?.remove(0))
+    }
+
+    /// [`Self::register`], with one result per pose estimator of `poses` (the learned method
+    /// only: one forward, then each estimator on its correspondences); `None` gives the
+    /// method's own estimate alone.
+    ///
+    /// This is the one method dispatch of the command line.
+    ///
+    /// # Errors
+    /// When the method fails or is not available, or `poses` is given for FPFH.
+    pub fn register_poses(
+        &self,
+        ref_: &PointCloud,
+        src: &PointCloud,
+        seed: u64,
+        poses: Option<&[PoseChoice]>,
+    ) -> anyhow::Result<Vec<RegistrationResult>> {
         match self.method {
             MethodArg::Fpfh => {
+                anyhow::ensure!(
+                    poses.is_none(),
+                    "--poses chooses among the learned method's estimators: it needs --method se3et"
+                );
                 let options = RegisterOptions {
                     method: Method::Fpfh,
                     fpfh: FpfhPipelineConfig {
@@ -88,7 +108,7 @@ impl MethodArgs {
                         ..self.fpfh_config()
                     },
                 };
-                Ok(se3et::register(ref_, src, &options)?)
+                Ok(vec![se3et::register(ref_, src, &options)?])
             }
             #[cfg(feature = "network")]
             MethodArg::Se3et => {
@@ -103,7 +123,7 @@ impl MethodArgs {
                     profile: self.profile,
                     scale: self.scale,
                 };
-                se3et::network::register_se3et(ref_, src, &options)
+                se3et::network::register_se3et_poses(ref_, src, &options, poses)
             }
             #[cfg(not(feature = "network"))]
             MethodArg::Se3et => anyhow::bail!(
