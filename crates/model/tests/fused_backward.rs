@@ -18,7 +18,7 @@ use burn::tensor::{Distribution, TensorData};
 use se3et_cloud::pyramid::{PyramidConfig, build_pyramid};
 use se3et_model::backbone::{
     BackboneConfig, BackboneInput, ConvGeometry, GroupNormEpn, KpConvInterSo3, NeighborIndices,
-    WeightParametrization, max_pool,
+    WeightParametrization, max_pool, residual_join,
 };
 use se3et_model::host;
 use se3et_model::test_util::{demo_crop, tensor_values, tiny_cloud};
@@ -322,6 +322,24 @@ fn max_pool_backward_matches_composed_and_finite_differences() {
         run: &run,
     };
     case.check(80, 1e-6, Some((1e-2, 1e-4)));
+}
+
+#[test]
+fn residual_join_backward_matches_composed_and_finite_differences() {
+    let y = random(5 * 6 * 4, 90);
+    // Sums at least 0.1 from LeakyReLU's kink, so no step of the differences crosses it.
+    let shortcut: Vec<f32> = random(y.len(), 91)
+        .iter()
+        .zip(&y)
+        .map(|(&r, &y)| r.signum() * (0.1 + r.abs()) - y)
+        .collect();
+    let run = |t: &Inputs<'_>| residual_join(t.get(0), t.get(1)).reshape([-1]);
+    let case = Case {
+        values: vec![y, shortcut],
+        shapes: vec![vec![5, 6, 4], vec![5, 6, 4]],
+        run: &run,
+    };
+    case.check(92, 1e-6, Some((1e-2, 1e-4)));
 }
 
 /// Collects every float parameter's gradient, in visiting order.

@@ -1,5 +1,6 @@
 //! The backbone's fused kernels as training ops with hand-written backward passes (see
-//! [`crate::backward`]): the convolution, GroupNorm with its activation, and max pooling. Their
+//! [`crate::backward`]): the convolution, GroupNorm with its activation, max pooling and the
+//! residual join. Their
 //! composed twins in `conv` / `blocks` are the definition the tests compare against.
 
 use std::sync::Arc;
@@ -320,8 +321,8 @@ pub(super) fn conv(
     out.reshape([p, NUM_ANCHORS, width / NUM_ANCHORS])
 }
 
-/// GroupNorm with its optional LeakyReLU ([`host::group_norm`]). Backward in two passes over
-/// `x` and `dy`: per-channel sums of `dz` and `dz · x̂` (`z` the pre-activation, `x̂` the
+/// GroupNorm with its optional LeakyReLU ([`host::group_norm`]). Backward, with the forward's
+/// group statistics, in two passes over `x` and `dy`: per-channel sums of `dz` and `dz · x̂` (`z` the pre-activation, `x̂` the
 /// normalised input), which give `dβ`, `dγ` and the group means of `dx̂ = γ dz` and `dx̂ · x̂`;
 /// then `dx = σ⁻¹ (dx̂ − mean(dx̂) − x̂ · mean(dx̂ · x̂))` per element.
 #[derive(Debug)]
@@ -331,13 +332,13 @@ struct GroupNormOp {
 }
 
 impl FusedOp<3> for GroupNormOp {
-    /// `(x, γ, β)`.
-    type Saved = (Tensor<2>, Tensor<2>, Tensor<2>);
+    /// `(x, γ, β)` and the forward's per-channel means and variances.
+    type Saved = (Tensor<2>, Tensor<2>, Tensor<2>, Vec<f64>, Vec<f64>);
 
     fn forward(&self, [x, weight, bias]: [Tensor<2>; 3]) -> (Tensor<2>, Self::Saved) {
         let device = x.device();
         let mut out = HostView::new(&x).values().to_vec();
-        host::group_norm(
+        let (means, variances) = host::group_norm(
             &mut out,
             HostView::new(&weight).values(),
             HostView::new(&bias).values(),
@@ -346,12 +347,12 @@ impl FusedOp<3> for GroupNormOp {
             self.slope,
         );
         let out = from_host(out, x.dims(), &device);
-        (out, (x, weight, bias))
+        (out, (x, weight, bias, means, variances))
     }
 
     fn backward(
         self,
-        (x, weight, bias): Self::Saved,
+        (x, weight, bias, means, variances): Self::Saved,
         grad: Tensor<2>,
         [want_x, want_w, want_b]: [bool; 3],
     ) -> [Option<Tensor<2>>; 3] {
@@ -365,7 +366,6 @@ impl FusedOp<3> for GroupNormOp {
             .map(|&v| f64::from(v))
             .collect();
         let beta = HostView::new(&bias);
-        let (means, variances) = host::group_statistics(x, c, self.groups);
         let rstd: Vec<f64> = variances
             .iter()
             .map(|v| 1.0 / (v + GROUP_NORM_EPS).sqrt())
@@ -535,6 +535,58 @@ pub(super) fn max_pool(x: Tensor<2>, geometry: &ConvGeometry) -> Tensor<2> {
         },
         [x],
     )
+}
+
+/// The residual join `LeakyReLU(y + shortcut)` of the bottleneck block ([`host::add_leaky`]).
+/// Backward: `dy` scaled by the slope where the output is not positive, the same gradient for
+/// both inputs.
+#[derive(Debug)]
+struct ResidualJoinOp {
+    slope: f32,
+}
+
+impl FusedOp<2> for ResidualJoinOp {
+    /// The output (its sign is that of the sum, as the slope is positive).
+    type Saved = Tensor<2>;
+
+    fn forward(&self, [y, shortcut]: [Tensor<2>; 2]) -> (Tensor<2>, Self::Saved) {
+        let device = y.device();
+        let mut out = HostView::new(&y).values().to_vec();
+        host::add_leaky(&mut out, HostView::new(&shortcut).values(), self.slope);
+        let out = from_host(out, y.dims(), &device);
+        (out.clone(), out)
+    }
+
+    fn backward(
+        self,
+        out: Self::Saved,
+        grad: Tensor<2>,
+        [want_y, want_shortcut]: [bool; 2],
+    ) -> [Option<Tensor<2>>; 2] {
+        let device = grad.device();
+        let dims = grad.dims();
+        let (ov, gv) = (HostView::new(&out), HostView::new(&grad));
+        let mut d = zeroed(ov.values().len());
+        d.par_chunks_mut(1 << 16)
+            .zip(gv.values().par_chunks(1 << 16))
+            .zip(ov.values().par_chunks(1 << 16))
+            .for_each(|((d, g), o)| {
+                for ((d, &g), &o) in d.iter_mut().zip(g).zip(o) {
+                    *d = if o > 0.0 { g } else { g * self.slope };
+                }
+            });
+        let d = from_host(d, dims, &device);
+        [want_y.then(|| d.clone()), want_shortcut.then_some(d)]
+    }
+}
+
+/// `LeakyReLU(y + shortcut)` of `(M, C)` rows as a training op (callers check
+/// [`crate::host::trainable`]).
+///
+/// # Shapes
+/// `y`, `shortcut`: `(M, C)` -> `(M, C)`.
+pub(super) fn residual_join(y: Tensor<2>, shortcut: Tensor<2>, slope: f32) -> Tensor<2> {
+    apply(ResidualJoinOp { slope }, [y, shortcut])
 }
 
 #[cfg(test)]

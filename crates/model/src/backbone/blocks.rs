@@ -269,14 +269,31 @@ impl ResnetBottleneckBlockEpn {
             Some(conv) => conv.forward(skip),
             None => skip,
         };
-        if crate::host::enabled(&y) {
-            let shortcut = crate::host::HostView::new(&shortcut);
-            return crate::host::in_place(y, |y| {
-                super::host::add_leaky(y, shortcut.values(), LEAKY_RELU_SLOPE as f32);
-            });
-        }
-        leaky_relu(y + shortcut)
+        residual_join(y, shortcut)
     }
+}
+
+/// The bottleneck block's residual join, `LeakyReLU(0.1)` of `y + shortcut`.
+///
+/// # Shapes
+/// `y`, `shortcut`: `(P, A, C)` -> `(P, A, C)`.
+pub fn residual_join(y: Tensor<3>, shortcut: Tensor<3>) -> Tensor<3> {
+    let [p, a, c] = y.dims();
+    if crate::host::trainable(&y) {
+        return super::backward::residual_join(
+            y.reshape([p, a * c]),
+            shortcut.reshape([p, a * c]),
+            LEAKY_RELU_SLOPE as f32,
+        )
+        .reshape([p, a, c]);
+    }
+    if crate::host::enabled(&y) {
+        let shortcut = crate::host::HostView::new(&shortcut);
+        return crate::host::in_place(y, |y| {
+            super::host::add_leaky(y, shortcut.values(), LEAKY_RELU_SLOPE as f32);
+        });
+    }
+    leaky_relu(y + shortcut)
 }
 
 /// Max over each query's neighbours, with a zero row for the sentinel (so padded rows are

@@ -304,7 +304,7 @@ fn channel_sums(x: &[f32], centre: &[f64], square: bool) -> Vec<f64> {
 /// The per-channel mean and variance of `(M, C)` rows with statistics per group of
 /// `C / groups` channels over all M rows (mean, then the mean square of the centred values, in
 /// `f64`), as [`group_norm`] uses them.
-pub(super) fn group_statistics(x: &[f32], c: usize, groups: usize) -> (Vec<f64>, Vec<f64>) {
+fn group_statistics(x: &[f32], c: usize, groups: usize) -> (Vec<f64>, Vec<f64>) {
     let per_group = c / groups;
     let count = (x.len() / c * per_group) as f64;
     let per_channel = |sums: Vec<f64>| -> Vec<f64> {
@@ -321,7 +321,8 @@ pub(super) fn group_statistics(x: &[f32], c: usize, groups: usize) -> (Vec<f64>,
 
 /// GroupNorm of `(M, C)` rows in place, statistics per group of `C / groups` channels over all
 /// M rows (mean, then the mean square of the centred values, in `f64`), then the affine map and,
-/// with `slope`, LeakyReLU.
+/// with `slope`, LeakyReLU. Returns the per-channel means and variances it used (the training
+/// backward reuses them instead of two more passes over the input).
 ///
 /// # Shapes
 /// `x`: `(M, C)` row-major; `weight`, `bias`: `(C)`.
@@ -332,7 +333,7 @@ pub fn group_norm(
     groups: usize,
     eps: f64,
     slope: Option<f32>,
-) {
+) -> (Vec<f64>, Vec<f64>) {
     let c = weight.len();
     let (means, variances) = group_statistics(x, c, groups);
     let (scale, shift): (Vec<f32>, Vec<f32>) = (0..c)
@@ -351,6 +352,7 @@ pub fn group_norm(
             }
         }
     });
+    (means, variances)
 }
 
 /// `x = LeakyReLU(x + y)` in place (the residual join of the bottleneck block).

@@ -28,7 +28,7 @@ use serde::{Deserialize, Serialize};
 
 pub use blocks::{
     GroupNormEpn, GroupNormParams, LastUnaryBlock, ResnetBottleneckBlockEpn, SimpleBlockEpn,
-    UnaryBlock, UnaryBlockEpn, max_over_anchors, max_pool, nearest_upsample,
+    UnaryBlock, UnaryBlockEpn, max_over_anchors, max_pool, nearest_upsample, residual_join,
 };
 pub use conv::{KpConvInterSo3, KpConvInterSo3Block, KpConvInterSo3Config, WeightParametrization};
 pub use geometry::{ConvGeometry, NeighborIndices};
