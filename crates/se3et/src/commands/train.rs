@@ -92,7 +92,40 @@ mod imp {
         }
     }
 
+    /// jemalloc's settings for a training process, on top of `.cargo/config.toml`'s: one arena
+    /// for every thread and freed pages kept for reuse. A step allocates and frees the same
+    /// large buffers from several threads; with the defaults about a tenth of the step went to
+    /// the kernel zeroing fresh pages. Measured on the real run (the same 4–8 steps resumed
+    /// from one checkpoint, three A/B pairs against the defaults): 8–9 % shorter steps, the same
+    /// peak RSS. Inference keeps the defaults, which return memory to the system.
+    const TRAINING_MALLOC_CONF: &str = "narenas:1,dirty_decay_ms:-1,muzzy_decay_ms:-1";
+    /// The variable jemalloc (as built by tikv-jemalloc-sys, prefixed) reads its settings from.
+    const MALLOC_CONF_VAR: &str = "_RJEM_MALLOC_CONF";
+
+    /// Runs this process again with [`TRAINING_MALLOC_CONF`] unless the variable is set (by an
+    /// earlier run of this function, or by a user who wants other settings): jemalloc reads
+    /// it once, before `main`.
+    #[cfg(all(unix, not(target_env = "msvc")))]
+    fn with_training_allocator() -> anyhow::Result<()> {
+        use std::os::unix::process::CommandExt as _;
+        if std::env::var_os(MALLOC_CONF_VAR).is_some() {
+            return Ok(());
+        }
+        let exe = std::env::current_exe().context("locating the se3et binary")?;
+        let error = std::process::Command::new(&exe)
+            .args(std::env::args_os().skip(1))
+            .env(MALLOC_CONF_VAR, TRAINING_MALLOC_CONF)
+            .exec();
+        Err(error).with_context(|| format!("re-running {} for training", exe.display()))
+    }
+
+    #[cfg(not(all(unix, not(target_env = "msvc"))))]
+    fn with_training_allocator() -> anyhow::Result<()> {
+        Ok(())
+    }
+
     pub fn run(args: Args) -> anyhow::Result<()> {
+        with_training_allocator()?;
         let stop = Arc::new(AtomicBool::new(false));
         let flag = Arc::clone(&stop);
         ctrlc::set_handler(move || flag.store(true, Ordering::SeqCst))
