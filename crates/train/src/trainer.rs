@@ -79,6 +79,20 @@ struct Accumulated {
 /// concurrently in one process (tests) still get the weights of their seed.
 static INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
+/// A model with freshly drawn parameters, drawn while holding [`INIT`] (after seeding the
+/// device with `seed`, when given): a resumed trainer draws too, before its checkpoint
+/// replaces the values, and those draws must not fall between another trainer's seed and its
+/// parameters.
+fn init_model(model_config: &Se3etConfig, device: &Device, seed: Option<u64>) -> Result<Se3et> {
+    let _guard = INIT
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
+    if let Some(seed) = seed {
+        device.seed(seed);
+    }
+    Ok(Se3et::init(model_config, device)?)
+}
+
 /// A training run in its run directory.
 pub struct Trainer {
     run_dir: PathBuf,
@@ -229,13 +243,7 @@ impl Trainer {
             model_config.to_toml_string()?.as_bytes(),
         )?;
         let device = Device::flex().autodiff();
-        let model = {
-            let _guard = INIT
-                .lock()
-                .unwrap_or_else(std::sync::PoisonError::into_inner);
-            device.seed(config.seed);
-            Se3et::init(&model_config, &device)?
-        };
+        let model = init_model(&model_config, &device, Some(config.seed))?;
         let meta = CheckpointState {
             format: checkpoint::FORMAT.into(),
             version: checkpoint::VERSION,
@@ -306,7 +314,7 @@ impl Trainer {
             });
         }
         let device = Device::flex().autodiff();
-        let model = Se3et::init(&model_config, &device)?;
+        let model = init_model(&model_config, &device, None)?;
         let (model, optimizer) = checkpoint::load_records(run_dir, &state, model, adam(&config))?;
         let data = TrainingData::new(&config)?;
         let (step, lr) = (state.step, state.lr);
