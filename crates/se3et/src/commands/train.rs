@@ -93,12 +93,14 @@ mod imp {
     }
 
     /// jemalloc's settings for a training process, on top of `.cargo/config.toml`'s: one arena
-    /// for every thread and freed pages kept for reuse. A step allocates and frees the same
-    /// large buffers from several threads; with the defaults about a tenth of the step went to
-    /// the kernel zeroing fresh pages. Measured on the real run (the same 4–8 steps resumed
-    /// from one checkpoint, three A/B pairs against the defaults): 8–9 % shorter steps, the same
-    /// peak RSS. Inference keeps the defaults, which return memory to the system.
-    const TRAINING_MALLOC_CONF: &str = "narenas:1,dirty_decay_ms:-1,muzzy_decay_ms:-1";
+    /// for every thread, and freed pages kept for a minute (several steps) before they go back
+    /// to the system. A step allocates and frees the same large buffers from several threads;
+    /// with the defaults about a tenth of the step went to the kernel zeroing fresh pages.
+    /// Measured on the real run (the same 5 steps resumed from one checkpoint, two A/B pairs
+    /// against the defaults): 4–7 % shorter steps, peak RSS 6.3 against 6.6 GB. Keeping freed
+    /// pages forever gave 8–9 % but let the RSS of a long run climb past 10 GB. Inference
+    /// keeps the defaults.
+    const TRAINING_MALLOC_CONF: &str = "narenas:1,dirty_decay_ms:60000,muzzy_decay_ms:0";
     /// The variable jemalloc (as built by tikv-jemalloc-sys, prefixed) reads its settings from.
     const MALLOC_CONF_VAR: &str = "_RJEM_MALLOC_CONF";
 
