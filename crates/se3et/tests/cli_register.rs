@@ -2,7 +2,7 @@
 
 mod common;
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use common::{demo, se3et, workspace};
 
@@ -133,29 +133,35 @@ fn register_reports_incomplete_network_options_missing_files_and_bad_ground_trut
     assert!(!ok && stderr.contains("expected 16 numbers"), "{stderr}");
 }
 
-#[test]
-fn eval_runs_a_pair_csv_with_rotations_skips_absent_fragments_and_writes_tables() {
-    let dir = tempfile::tempdir().unwrap();
-    let scene = dir.path().join("fragments/demo-scene");
+/// A benchmark in `dir`: the demo pair as fragments 0 and 6 of `demo-scene`, and a pairs CSV
+/// (3DMatch list, the demo ground truth) pairing fragment 0 with each of `src_ids`. Returns the
+/// CSV and the fragments root.
+fn demo_benchmark(dir: &Path, src_ids: &[usize]) -> (PathBuf, PathBuf) {
+    let fragments = dir.join("fragments");
+    let scene = fragments.join("demo-scene");
     std::fs::create_dir_all(&scene).unwrap();
     std::fs::copy(demo("ref.npy"), scene.join("cloud_bin_0.npy")).unwrap();
     std::fs::copy(demo("src.npy"), scene.join("cloud_bin_6.npy")).unwrap();
-    let gt: Vec<String> = std::fs::read_to_string(demo("ref_from_src.txt"))
-        .unwrap()
-        .split_whitespace()
-        .map(str::to_string)
-        .collect();
+    let gt = std::fs::read_to_string(demo("ref_from_src.txt")).unwrap();
+    let gt = gt.split_whitespace().collect::<Vec<_>>().join(",");
     let header = (0..16)
         .map(|k| format!("t{}{}", k / 4, k % 4))
         .collect::<Vec<_>>()
         .join(",");
-    let csv = format!(
-        "scene,ref_id,src_id,benchmark,{header}\ndemo-scene,0,6,3DMatch,{g}\ndemo-scene,0,9,3DMatch,{g}\n",
-        g = gt.join(",")
-    );
-    let pairs = dir.path().join("pairs.csv");
+    let mut csv = format!("scene,ref_id,src_id,benchmark,{header}\n");
+    for id in src_ids {
+        csv.push_str(&format!("demo-scene,0,{id},3DMatch,{gt}\n"));
+    }
+    let pairs = dir.join("pairs.csv");
     std::fs::write(&pairs, csv).unwrap();
-    let fragments = dir.path().join("fragments");
+    (pairs, fragments)
+}
+
+#[test]
+fn eval_runs_a_pair_csv_with_rotations_skips_absent_fragments_and_writes_tables() {
+    let dir = tempfile::tempdir().unwrap();
+    // Fragment 9 is absent: its pair is skipped.
+    let (pairs, fragments) = demo_benchmark(dir.path(), &[6, 9]);
     // One rotated trial per pair, into `out`.
     let eval = |out: &Path| {
         se3et(&[
@@ -278,26 +284,8 @@ fn register_with_the_network_and_random_weights_says_so_and_writes_the_profile()
 #[test]
 fn eval_with_poses_reports_each_estimator_from_one_forward_and_refuses_them_for_fpfh() {
     let dir = tempfile::tempdir().unwrap();
-    let scene = dir.path().join("fragments/demo-scene");
-    std::fs::create_dir_all(&scene).unwrap();
-    std::fs::copy(demo("ref.npy"), scene.join("cloud_bin_0.npy")).unwrap();
-    std::fs::copy(demo("src.npy"), scene.join("cloud_bin_6.npy")).unwrap();
-    let gt = std::fs::read_to_string(demo("ref_from_src.txt")).unwrap();
-    let gt: Vec<&str> = gt.split_whitespace().collect();
-    let header = (0..16)
-        .map(|k| format!("t{}{}", k / 4, k % 4))
-        .collect::<Vec<_>>()
-        .join(",");
-    let pairs = dir.path().join("pairs.csv");
-    std::fs::write(
-        &pairs,
-        format!(
-            "scene,ref_id,src_id,benchmark,{header}\ndemo-scene,0,6,3DMatch,{}\n",
-            gt.join(",")
-        ),
-    )
-    .unwrap();
-    let fragments = dir.path().join("fragments");
+    let (pairs, fragments) = demo_benchmark(dir.path(), &[6]);
+    let scene = fragments.join("demo-scene");
     let config = workspace().join("configs/tiny.toml");
     let out = dir.path().join("out");
     let eval = |method: &str, poses: &str| {
