@@ -351,6 +351,8 @@ fn eval_with_poses_reports_each_estimator_from_one_forward_and_refuses_them_for_
     assert!(!ok && stderr.contains("needs --method se3et"), "{stderr}");
     let (ok, _, stderr) = eval("se3et", "lgr,ransac-2");
     assert!(!ok && stderr.contains("ransac-N"), "{stderr}");
+    let (ok, _, stderr) = eval("se3et", "ransac-500,lgr,ransac-500");
+    assert!(!ok && stderr.contains("`ransac-500` twice"), "{stderr}");
 }
 
 /// `(RRE, RTE, voxel)` of `se3et register` with default flags on `ref`, `src` and `gt`.

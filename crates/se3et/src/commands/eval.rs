@@ -192,6 +192,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         args.poses.is_empty() || args.method.method == MethodArg::Se3et,
         "--poses chooses among the learned method's estimators: it needs --method se3et"
     );
+    for (i, pose) in args.poses.iter().enumerate() {
+        anyhow::ensure!(
+            !args.poses[..i].contains(pose),
+            "--poses names `{pose}` twice"
+        );
+    }
 
     let mut available = Vec::new();
     let mut num_skipped = 0usize;
