@@ -232,7 +232,9 @@ pub fn register_with_model_poses(
             device,
         )
         .context("SE3ET forward")?;
-    let forward_ms = total.elapsed().as_secs_f64() * 1e3;
+    // The forward's time without its own pose step; each estimator adds its own.
+    let forward_ms =
+        total.elapsed().as_secs_f64() * 1e3 - output.timings_ms.get("pose").copied().unwrap_or(0.0);
     let sample = AutoVoxelConfig::default().sample_points;
     let spacing = measure_cloud(&ref_.points, sample, "ref cloud")?
         .spacing_m
