@@ -1,7 +1,7 @@
 //! The backbone's fused kernels as training ops with hand-written backward passes (see
 //! [`crate::backward`]): the convolution, GroupNorm with its activation, max pooling and the
-//! residual join. Their
-//! composed twins in `conv` / `blocks` are the definition the tests compare against.
+//! residual join. Their composed twins in `conv` / `blocks` are the definition the tests compare
+//! against.
 
 use std::sync::Arc;
 
@@ -322,9 +322,10 @@ pub(super) fn conv(
 }
 
 /// GroupNorm with its optional LeakyReLU ([`host::group_norm`]). Backward, with the forward's
-/// group statistics, in two passes over `x` and `dy`: per-channel sums of `dz` and `dz · x̂` (`z` the pre-activation, `x̂` the
-/// normalised input), which give `dβ`, `dγ` and the group means of `dx̂ = γ dz` and `dx̂ · x̂`;
-/// then `dx = σ⁻¹ (dx̂ − mean(dx̂) − x̂ · mean(dx̂ · x̂))` per element.
+/// group statistics, in two passes over `x` and `dy`: per-channel sums of `dz` and `dz · x̂`
+/// (`z` the pre-activation, `x̂` the normalised input), which give `dβ`, `dγ` and the group
+/// means of `dx̂ = γ dz` and `dx̂ · x̂`; then `dx = σ⁻¹ (dx̂ − mean(dx̂) − x̂ · mean(dx̂ · x̂))` per
+/// element.
 #[derive(Debug)]
 struct GroupNormOp {
     groups: usize,
