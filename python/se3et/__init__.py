@@ -87,10 +87,11 @@ def register(ref: CloudLike, src: CloudLike, method: str = "fpfh", **options: An
     ``FpfhPipelineConfig`` (``voxel_size`` in metres or ``"auto"``, ``seed``, ``icp_refine``, ``ransac={...}``, ...),
     unknown ones raise ``ConfigError``.
 
-    ``method="se3et"``: the network, loaded for this call (use ``Model`` to load it once);
-    options ``config`` (TOML path, required), ``weights`` (safetensors path) or
-    ``random_init=True`` with ``seed`` (no trained weights are published; random weights give
-    meaningless estimates, flagged in ``warnings`` and ``reliable=False``), ``profile``.
+    ``method="se3et"``: the network, loaded for this call (use ``Model`` to load it once): the
+    model shipped with se3et (``models/se3et-i2-synth``, embedded) unless options name another:
+    ``config`` (TOML path) with ``weights`` (safetensors path), ``weights`` alone (with the
+    shipped config), or ``random_init=True`` with ``seed`` (random weights give meaningless
+    estimates, flagged in ``warnings`` and ``reliable=False``); ``profile``.
     """
     return _se3et.register(_cloud(ref), _cloud(src), method, _options(options))
 
@@ -154,20 +155,24 @@ def rre_rte(estimate: np.ndarray, gt: np.ndarray) -> "tuple[float, float]":
 
 
 class Model:
-    """The SE3ET network, loaded once: ``Model(config, weights)`` or, as no trained weights are
-    published yet, ``Model(config, random_init=True, seed=1)`` (random weights: estimates are
+    """The SE3ET network, loaded once: ``Model()`` is the shipped model (``models/se3et-i2-synth``,
+    embedded), ``Model(config, weights)`` another one, ``Model(weights=...)`` other weights for
+    the shipped config, ``Model(config, random_init=True, seed=1)`` random weights (estimates are
     meaningless, and each result says so in ``warnings``)."""
 
     def __init__(
         self,
-        config: Union[str, "os.PathLike[str]"],
+        config: Optional[Union[str, "os.PathLike[str]"]] = None,
         weights: Optional[Union[str, "os.PathLike[str]"]] = None,
         *,
         random_init: bool = False,
         seed: int = 0,
     ) -> None:
         self._model = _se3et.Model(
-            os.fspath(config), None if weights is None else os.fspath(weights), random_init=random_init, seed=seed
+            None if config is None else os.fspath(config),
+            None if weights is None else os.fspath(weights),
+            random_init=random_init,
+            seed=seed,
         )
 
     @property

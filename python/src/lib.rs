@@ -345,17 +345,11 @@ impl MethodOptions {
                         "unknown se3et option(s) {unknown:?}; known: {known:?}"
                     )));
                 }
-                let config_path = object
-                    .get("config")
-                    .and_then(|v| v.as_str())
-                    .map(PathBuf::from)
-                    .ok_or_else(|| {
-                        BindingError::config(
-                            "method 'se3et' needs config=PATH (e.g. configs/se3et_i_3dmatch.toml)",
-                        )
-                    })?;
                 let options = NetworkOptions {
-                    config_path,
+                    config_path: object
+                        .get("config")
+                        .and_then(|v| v.as_str())
+                        .map(PathBuf::from),
                     weights_path: object
                         .get("weights")
                         .and_then(|v| v.as_str())
@@ -412,16 +406,23 @@ impl MethodOptions {
     }
 }
 
-/// Exactly one of `weights` and `random_init`: a typed error before anything is loaded.
+/// The rules of [`NetworkOptions::validate`] in the binding's words: a typed error before
+/// anything is loaded.
 fn check_weights(options: &NetworkOptions) -> anyhow::Result<()> {
-    match (&options.weights_path, options.random_init) {
-        (Some(_), true) => Err(BindingError::config(
+    match (
+        &options.config_path,
+        &options.weights_path,
+        options.random_init,
+    ) {
+        (_, Some(_), true) => Err(BindingError::config(
             "give either weights or random_init=True, not both",
         )),
-        (None, false) => Err(BindingError::config(
-            "the se3et method needs weights=PATH (safetensors), or random_init=True for smoke \
-             tests: no trained weights are published by the official repository",
-        )),
+        (Some(config), None, false) => Err(BindingError::config(format!(
+            "config={} needs weights=PATH (safetensors), or random_init=True for smoke tests; \
+             leave out both for the shipped model {}",
+            config.display(),
+            se3et::network::SHIPPED_MODEL
+        ))),
         _ => Ok(()),
     }
 }
@@ -844,14 +845,14 @@ impl Model {
 
 #[pymethods]
 impl Model {
-    /// Loads the model of `config` (TOML) with `weights` (safetensors), or random weights seeded
-    /// by `seed` when `random_init` (no trained weights are published: the estimates are then
-    /// meaningless, and every result says so).
+    /// Loads the shipped model, or the model of `config` (TOML) with `weights` (safetensors), or
+    /// random weights seeded by `seed` when `random_init` (the estimates are then meaningless, and
+    /// every result says so); `weights` alone go with the shipped config.
     #[new]
-    #[pyo3(signature = (config, weights = None, *, random_init = false, seed = 0))]
+    #[pyo3(signature = (config = None, weights = None, *, random_init = false, seed = 0))]
     fn new(
         py: Python<'_>,
-        config: PathBuf,
+        config: Option<PathBuf>,
         weights: Option<PathBuf>,
         random_init: bool,
         seed: u64,

@@ -66,8 +66,10 @@ def test_bad_options_raise_config_errors(cloud):
         se3et.voxel_downsample(cloud, 0.1, mode="median")
     with pytest.raises(se3et.InvalidInputError, match="voxel size"):
         se3et.voxel_downsample(cloud, -1.0)
-    with pytest.raises(se3et.ConfigError, match="config"):
-        se3et.register(cloud, cloud, method="se3et", random_init=True)
+    with pytest.raises(se3et.ConfigError, match="shipped model"):
+        se3et.register(cloud, cloud, method="se3et", config=str(TINY_CONFIG))
+    with pytest.raises(se3et.ConfigError, match="not both"):
+        se3et.register(cloud, cloud, method="se3et", weights="w.safetensors", random_init=True)
 
 
 def test_too_few_points_is_a_typed_error_not_a_crash():

@@ -1,4 +1,4 @@
-"""The network as an object, on the tiny config with random weights (no trained weights exist)."""
+"""The network as an object: the tiny config with random weights, and the shipped model."""
 
 import numpy as np
 import pytest
@@ -44,3 +44,15 @@ def test_features_are_per_point_and_deterministic(model, crops):
     again = model.features(ref)
     for key in features:
         np.testing.assert_array_equal(features[key], again[key], err_msg=key)
+
+
+def test_the_shipped_model_registers_the_demo_pair_with_no_option(demo):
+    ref, src, gt = demo
+    shipped = se3et.Model()
+    assert not shipped.random_init
+    result = shipped.register(ref, src)
+    rre, rte = se3et.rre_rte(result.ref_from_src, gt)
+    assert rre < 15.0 and rte < 0.3, (rre, rte)
+    assert not any("random" in w for w in result.warnings)
+    once = se3et.register(ref, src, method="se3et")
+    np.testing.assert_array_equal(once.ref_from_src, result.ref_from_src)

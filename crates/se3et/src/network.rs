@@ -1,7 +1,8 @@
-//! The learned SE3ET method: [`register_se3et`] loads a model (config + weights) and registers
-//! two clouds with it, returning the same [`RegistrationResult`] as the classical pipeline.
+//! The learned SE3ET method: [`register_se3et`] loads a model (config + weights, by default the
+//! shipped one) and registers two clouds with it, returning the same [`RegistrationResult`] as
+//! the classical pipeline.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::Context;
@@ -19,12 +20,39 @@ use se3et_registration::scale::{AutoVoxelConfig, measure_cloud};
 
 use crate::{InputScale, PoseChoice};
 
+/// The model shipped with se3et, embedded in the binary (`models/se3et-i2-synth/`: its config
+/// with the calibrated neighbour limits, its weights with the official keys, and its model card
+/// `MODEL_CARD.md`), so that it needs no file at run time, also after `cargo install`.
+pub const SHIPPED_MODEL: &str = "se3et-i2-synth";
+const SHIPPED_CONFIG_TOML: &str = include_str!("../../../models/se3et-i2-synth/model.toml");
+const SHIPPED_WEIGHTS: &[u8] = include_bytes!("../../../models/se3et-i2-synth/model.safetensors");
+
+/// The shipped model's config ([`SHIPPED_MODEL`]).
+///
+/// # Errors
+/// A malformed embedded config (a test parses it, so a tested build has none).
+pub fn shipped_config() -> anyhow::Result<Se3etConfig> {
+    Ok(Se3etConfig::from_toml_str(
+        SHIPPED_CONFIG_TOML,
+        &shipped_source("model.toml"),
+    )?)
+}
+
+/// How the shipped model's files are named in errors.
+fn shipped_source(file: &str) -> PathBuf {
+    Path::new("<shipped>").join(SHIPPED_MODEL).join(file)
+}
+
 /// How [`register_se3et`] obtains and runs the model.
+///
+/// With neither `config_path` nor `weights_path` nor `random_init` it runs the shipped model
+/// ([`SHIPPED_MODEL`]); `weights_path` alone gives those weights with the shipped config.
 #[derive(Debug, Clone, PartialEq)]
 pub struct NetworkOptions {
-    /// The model config (TOML, `configs/*.toml`).
-    pub config_path: PathBuf,
-    /// Safetensors weights with the official keys; required unless `random_init`.
+    /// The model config (TOML, `configs/*.toml`); `None`: the shipped model's.
+    pub config_path: Option<PathBuf>,
+    /// Safetensors weights with the official keys; required with `config_path` unless
+    /// `random_init`; `None` without `config_path`: the shipped weights.
     pub weights_path: Option<PathBuf>,
     /// Use randomly initialised weights (for timing and smoke tests; the estimate is meaningless).
     pub random_init: bool,
@@ -87,18 +115,19 @@ fn scaled(points: &[[f32; 3]], factor: f64) -> Vec<[f32; 3]> {
     points.iter().map(|p| p.map(|c| c * f)).collect()
 }
 
-/// Loads the model of `options` on `device`: weights from `weights_path`, or random weights
-/// (seeded) when `random_init` is set, with a warning.
+/// Loads the model of `options` on `device`: weights from `weights_path`, the shipped model when
+/// no file is named, or random weights (seeded) when `random_init` is set, with a warning.
 ///
 /// # Errors
-/// A bad config or weights file, or neither weights nor `random_init`.
+/// A bad config or weights file, both weights and `random_init`, or a config without weights.
 pub fn load_model(options: &NetworkOptions, device: &Device) -> anyhow::Result<Se3et> {
-    let config = Se3etConfig::from_file(&options.config_path)?;
+    options.validate()?;
+    let config = match &options.config_path {
+        Some(path) => Se3etConfig::from_file(path)?,
+        None => shipped_config()?,
+    };
     match (&options.weights_path, options.random_init) {
-        (Some(_), true) => {
-            anyhow::bail!("give either --weights or --random-init, not both")
-        }
-        (Some(path), false) => Se3et::load(&config, path, device)
+        (Some(path), _) => Se3et::load(&config, path, device)
             .with_context(|| format!("loading weights {}", path.display())),
         (None, true) => {
             tracing::warn!(
@@ -108,10 +137,34 @@ pub fn load_model(options: &NetworkOptions, device: &Device) -> anyhow::Result<S
             device.seed(options.seed);
             Ok(Se3et::init(&config, device)?)
         }
-        (None, false) => anyhow::bail!(
-            "the se3et method needs --weights FILE (or --random-init for smoke tests); no trained \
-             weights are published by the official repository"
-        ),
+        (None, false) => Ok(Se3et::load_bytes(
+            &config,
+            SHIPPED_WEIGHTS.to_vec(),
+            "",
+            &shipped_source("model.safetensors"),
+            device,
+        )?),
+    }
+}
+
+impl NetworkOptions {
+    /// Checks that the options name one model, before anything is loaded.
+    ///
+    /// # Errors
+    /// Both weights and `random_init`, or a config without weights (the shipped weights belong
+    /// to the shipped config only).
+    pub fn validate(&self) -> anyhow::Result<()> {
+        match (&self.config_path, &self.weights_path, self.random_init) {
+            (_, Some(_), true) => {
+                anyhow::bail!("give either --weights or --random-init, not both")
+            }
+            (Some(config), None, false) => anyhow::bail!(
+                "--config {} needs --weights FILE (or --random-init for smoke tests); leave out \
+                 both for the shipped model {SHIPPED_MODEL}",
+                config.display()
+            ),
+            _ => Ok(()),
+        }
     }
 }
 
@@ -444,8 +497,9 @@ mod tests {
 
     fn tiny_options() -> NetworkOptions {
         NetworkOptions {
-            config_path: std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-                .join("../../configs/tiny.toml"),
+            config_path: Some(
+                std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/tiny.toml"),
+            ),
             weights_path: None,
             random_init: true,
             seed: 5,
@@ -541,10 +595,58 @@ mod tests {
             .to_string();
         assert!(message.contains("--weights"), "{message}");
         let missing = NetworkOptions {
-            config_path: "/nonexistent/model.toml".into(),
+            config_path: Some("/nonexistent/model.toml".into()),
             ..tiny_options()
         };
         assert!(register_se3et(&cloud, &cloud, &missing).is_err());
+    }
+
+    #[test]
+    fn the_shipped_model_loads_without_files_and_config_without_weights_is_refused() {
+        // Loading initialises the parameters before overwriting them: it draws from the RNG too.
+        let _turn = DEVICE_RNG
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        let shipped = NetworkOptions {
+            config_path: None,
+            random_init: false,
+            ..tiny_options()
+        };
+        let device = se3et_model::default_device();
+        let model = load_model(&shipped, &device).unwrap();
+        let on_disk = Se3etConfig::from_file(
+            &Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("../../models")
+                .join(SHIPPED_MODEL)
+                .join("model.toml"),
+        )
+        .unwrap();
+        assert_eq!(model.config(), &on_disk);
+        assert_eq!(model.config(), &shipped_config().unwrap());
+        let message = NetworkOptions {
+            random_init: false,
+            ..tiny_options()
+        }
+        .validate()
+        .unwrap_err()
+        .to_string();
+        assert!(message.contains("shipped model"), "{message}");
+        let both = NetworkOptions {
+            weights_path: Some("w.safetensors".into()),
+            ..shipped
+        };
+        assert!(
+            both.validate().is_ok(),
+            "weights alone go with the shipped config"
+        );
+        let message = NetworkOptions {
+            random_init: true,
+            ..both
+        }
+        .validate()
+        .unwrap_err()
+        .to_string();
+        assert!(message.contains("not both"), "{message}");
     }
 
     #[test]

@@ -4,7 +4,7 @@ mod common;
 
 use std::path::{Path, PathBuf};
 
-use common::{demo, se3et, workspace};
+use common::{demo, register_demo_se3et, se3et, workspace};
 
 fn rre_of(stdout: &str) -> f64 {
     let line = stdout
@@ -78,33 +78,15 @@ fn register_prints_the_pose_writes_json_and_the_aligned_cloud_and_scores_against
 #[test]
 fn register_reports_incomplete_network_options_missing_files_and_bad_ground_truth() {
     let (ref_, src) = (demo("ref.npy"), demo("src.npy"));
-    let (ok, _, stderr) = se3et(&[
-        "register",
-        ref_.to_str().unwrap(),
-        src.to_str().unwrap(),
-        "--method",
-        "se3et",
-    ]);
+    // A config without weights is ambiguous (the shipped weights belong to the shipped config).
+    let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/tiny.toml");
+    let (ok, _, stderr) = register_demo_se3et(&["--config", config.to_str().unwrap()]);
     let expected = if cfg!(feature = "network") {
-        "--method se3et needs --config FILE"
+        "needs --weights FILE (or --random-init for smoke tests); leave out both for the shipped model"
     } else {
         "no network"
     };
     assert!(!ok && stderr.contains(expected), "{stderr}");
-    if cfg!(feature = "network") {
-        // No trained weights ship: the network refuses to run unless random weights are explicit.
-        let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/tiny.toml");
-        let (ok, _, stderr) = se3et(&[
-            "register",
-            ref_.to_str().unwrap(),
-            src.to_str().unwrap(),
-            "--method",
-            "se3et",
-            "--config",
-            config.to_str().unwrap(),
-        ]);
-        assert!(!ok && stderr.contains("--random-init"), "{stderr}");
-    }
     for (flag, value) in [("--voxel-size", "0"), ("--scale", "0")] {
         let (ok, _, stderr) = se3et(&[
             "register",
@@ -131,6 +113,36 @@ fn register_reports_incomplete_network_options_missing_files_and_bad_ground_trut
         bad_gt.to_str().unwrap(),
     ]);
     assert!(!ok && stderr.contains("expected 16 numbers"), "{stderr}");
+}
+
+/// The acceptance test of the shipped model: `--method se3et` and nothing else registers the
+/// demo pair as given (the benchmark's success: RRE < 15°, RTE < 0.3 m). Its model card
+/// (`models/se3et-i2-synth/MODEL_CARD.md`) says where it still fails (this pair rotated).
+#[cfg(feature = "network")]
+#[test]
+fn the_shipped_model_registers_the_demo_pair_with_no_model_flag() {
+    let dir = tempfile::tempdir().unwrap();
+    let json = dir.path().join("result.json");
+    let (ok, stdout, stderr) = register_demo_se3et(&[
+        "--gt",
+        demo("ref_from_src.txt").to_str().unwrap(),
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    assert!(ok, "{stderr}");
+    let value: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(value["method"], "se3et");
+    let (rre, rte) = (
+        value["rre_deg"].as_f64().unwrap(),
+        value["rte_m"].as_f64().unwrap(),
+    );
+    assert!(
+        rre < 15.0 && rte < 0.3,
+        "RRE {rre} deg, RTE {rte} m\n{stdout}"
+    );
+    let warnings = value["warnings"].to_string();
+    assert!(!warnings.contains("random"), "{warnings}");
 }
 
 /// A benchmark in `dir`: the demo pair as fragments 0 and 6 of `demo-scene`, and a pairs CSV
@@ -239,12 +251,7 @@ fn register_with_the_network_and_random_weights_says_so_and_writes_the_profile()
     let dir = tempfile::tempdir().unwrap();
     let json_path = dir.path().join("result.json");
     let config = workspace().join("configs/tiny.toml");
-    let (ok, stdout, stderr) = se3et(&[
-        "register",
-        demo("ref.npy").to_str().unwrap(),
-        demo("src.npy").to_str().unwrap(),
-        "--method",
-        "se3et",
+    let (ok, stdout, stderr) = register_demo_se3et(&[
         "--config",
         config.to_str().unwrap(),
         "--random-init",

@@ -7,7 +7,7 @@ use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use common::{demo, se3et, workspace};
+use common::{register_demo_se3et, se3et, workspace};
 
 fn tiny_config() -> String {
     workspace()
@@ -72,12 +72,7 @@ fn train_stops_resumes_and_its_weights_register_a_pair() {
     let png = std::fs::read(run.join("curves.png")).unwrap();
     assert_eq!(&png[..4], b"\x89PNG");
 
-    let (ok, stdout, stderr) = se3et(&[
-        "register",
-        demo("ref.npy").to_str().unwrap(),
-        demo("src.npy").to_str().unwrap(),
-        "--method",
-        "se3et",
+    let (ok, stdout, stderr) = register_demo_se3et(&[
         "--config",
         run.join("model.toml").to_str().unwrap(),
         "--weights",

@@ -97,7 +97,9 @@ pub struct RunLog {
 
 impl RunLog {
     /// Opens the log of `run_dir`, keeping only records up to `step` (a resumed run repeats the
-    /// steps after its checkpoint, so their lines from the interrupted run are dropped).
+    /// steps after its checkpoint, so their lines from the interrupted run are dropped). The kept
+    /// lines are written back as they were, byte for byte: parsing and printing a float again
+    /// need not give the same digits.
     ///
     /// # Errors
     /// [`TrainError::Io`]; [`TrainError::CorruptCheckpoint`] naming the log for a line that is
@@ -105,12 +107,17 @@ impl RunLog {
     pub fn open(run_dir: &Path, step: usize) -> Result<Self> {
         let path = run_dir.join(LOG_FILE);
         let mut records = Vec::new();
+        let mut kept = String::new();
         if path.is_file() {
             let text = std::fs::read_to_string(&path).map_err(io_error(&path))?;
             let lines: Vec<&str> = text.lines().collect();
             for (k, line) in lines.iter().enumerate() {
                 match serde_json::from_str::<LogRecord>(line) {
-                    Ok(r) if r.step() <= step => records.push(r),
+                    Ok(r) if r.step() <= step => {
+                        records.push(r);
+                        kept.push_str(line);
+                        kept.push('\n');
+                    }
                     Ok(_) => {}
                     // An interrupted write leaves at most a partial last line.
                     Err(_) if k + 1 == lines.len() && !text.ends_with('\n') => {}
@@ -123,17 +130,8 @@ impl RunLog {
                 }
             }
         }
-        let log = Self { path, records };
-        log.rewrite()?;
-        Ok(log)
-    }
-
-    fn rewrite(&self) -> Result<()> {
-        let mut text = String::new();
-        for r in &self.records {
-            text.push_str(&line(r)?);
-        }
-        crate::checkpoint::write_atomic(&self.path, text.as_bytes())
+        crate::checkpoint::write_atomic(&path, kept.as_bytes())?;
+        Ok(Self { path, records })
     }
 
     /// Appends `record`.
@@ -158,4 +156,37 @@ fn line(record: &LogRecord) -> Result<String> {
     let mut text = serde_json::to_string(record).map_err(|e| TrainError::Config(e.to_string()))?;
     text.push('\n');
     Ok(text)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn reopening_keeps_the_lines_up_to_the_step_byte_for_byte_and_drops_the_rest() {
+        let dir = tempfile::tempdir().unwrap();
+        // A line of a real run whose float prints with other digits after a parse.
+        let step = |k: usize| {
+            format!(
+                r#"{{"kind":"step","step":{k},"loss":2.725311517715454,"coarse_loss":0.936301589012146,"fine_loss":1.789009928703308,"lr":0.0000984193226658097,"grad_norm":3.1,"clipped":false,"num_points":[27537,26096],"timings":{{"data_ms":3.285764,"pyramid_ms":180.51020200000002,"forward_ms":1.0,"backward_ms":2.0,"optimizer_ms":0.5,"total_ms":4.0}},"metrics":{{"ir":0.5}}}}"#
+            )
+        };
+        let kept = format!("{}\n{}\n", step(1), step(2));
+        let text = format!("{kept}{}\n{}", step(3), &step(4)[..40]);
+        std::fs::write(dir.path().join(LOG_FILE), &text).unwrap();
+        let log = RunLog::open(dir.path(), 2).unwrap();
+        assert_eq!(log.records.len(), 2);
+        assert_eq!(log.records[1].step(), 2);
+        assert_eq!(
+            std::fs::read_to_string(dir.path().join(LOG_FILE)).unwrap(),
+            kept
+        );
+        std::fs::write(
+            dir.path().join(LOG_FILE),
+            format!("{kept}not json\n{}", step(3)),
+        )
+        .unwrap();
+        let error = RunLog::open(dir.path(), 3).unwrap_err().to_string();
+        assert!(error.contains("line 3"), "{error}");
+    }
 }

@@ -119,6 +119,24 @@ def main():
     totals = [f"**{sum(success[n].values())}/{len(rows)}**" for n in names]
     print("| **total** | | " + " | ".join(totals) + " |")
     print("| median time ms | | " + " | ".join(f"{np.median(times[n]):.0f}" for n in names) + " |")
+    print_protocols(rows)
+
+
+def print_protocols(rows):
+    """Open3D's successes per benchmark list and protocol (trial 0 as given, the others rotated),
+    with the mean RRE / RTE of the successes, as the blocks of `se3et eval`."""
+    print("\n| Open3D: list / protocol | success | mean RRE deg / RTE m of successes | median ms |")
+    print("| --- | --- | --- | --- |")
+    for bench in sorted({r["benchmark"] for r in rows}):
+        for protocol, keep in (("original", lambda t: t == 0), ("rotated", lambda t: t > 0)):
+            sel = [r for r in rows if r["benchmark"] == bench and keep(r["trial"])]
+            if not sel:
+                continue
+            ok = [r for r in sel if r["success"]]
+            errors = (f"{np.mean([r['rre_deg'] for r in ok]):.2f} / {np.mean([r['rte_m'] for r in ok]):.3f}"
+                      if ok else "-")
+            median = np.median([r["time_ms"] for r in sel])
+            print(f"| {bench} / {protocol} | {len(ok)}/{len(sel)} | {errors} | {median:.0f} |")
 
 
 if __name__ == "__main__":

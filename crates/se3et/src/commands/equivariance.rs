@@ -13,10 +13,10 @@ use std::path::PathBuf;
 /// Arguments of `se3et equivariance`.
 #[derive(clap::Args)]
 pub struct Args {
-    /// Model configuration (TOML, e.g. configs/tiny.toml).
+    /// Model configuration (TOML, e.g. configs/tiny.toml); default: the shipped model's.
     #[arg(long)]
-    pub config: PathBuf,
-    /// Network weights (safetensors with the official keys).
+    pub config: Option<PathBuf>,
+    /// Network weights (safetensors with the official keys); default: the shipped model's.
     #[arg(long, conflicts_with = "random_init")]
     pub weights: Option<PathBuf>,
     /// Use random weights (seeded by --seed).
@@ -260,7 +260,10 @@ mod imp {
         let max_eq = fold(&|s| s.equivariant_rel_error);
         let max_inv = fold(&|s| s.invariant_rel_error);
         let report = Report {
-            config: args.config.display().to_string(),
+            config: args.config.as_ref().map_or_else(
+                || format!("shipped {}", se3et::network::SHIPPED_MODEL),
+                |path| path.display().to_string(),
+            ),
             random_init: args.random_init,
             num_rotations: rotations.len(),
             max_pose_rre_deg: rotations.iter().map(|r| r.pose_rre_deg).fold(0.0, f64::max),

@@ -17,7 +17,8 @@ use se3et::{
 pub enum MethodArg {
     /// Classical global pipeline: voxel, normals, FPFH, mutual matching, RANSAC, point-to-plane ICP.
     Fpfh,
-    /// The SE3ET network (needs the `network` feature; uses --config, --weights, --random-init, --profile).
+    /// The SE3ET network: the shipped model unless --config/--weights name another (needs the
+    /// `network` feature; uses --config, --weights, --random-init, --profile).
     Se3et,
 }
 
@@ -42,10 +43,12 @@ pub struct MethodArgs {
     /// Skip the ICP refinement of the FPFH pipeline (RANSAC estimate only).
     #[arg(long)]
     pub no_icp: bool,
-    /// (--method se3et) model configuration file (TOML).
+    /// (--method se3et) model configuration file (TOML), with --weights or --random-init;
+    /// default: the shipped model's.
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// (--method se3et) network weights (safetensors or an official checkpoint).
+    /// (--method se3et) network weights (safetensors or an official checkpoint); default: the
+    /// shipped model's.
     #[arg(long)]
     pub weights: Option<PathBuf>,
     /// (--method se3et) run with randomly initialised weights (for timing and smoke tests).
@@ -112,11 +115,8 @@ impl MethodArgs {
             }
             #[cfg(feature = "network")]
             MethodArg::Se3et => {
-                let config_path = self.config.clone().context(
-                    "--method se3et needs --config FILE (e.g. configs/se3et_i_3dmatch.toml)",
-                )?;
                 let options = se3et::network::NetworkOptions {
-                    config_path,
+                    config_path: self.config.clone(),
                     weights_path: self.weights.clone(),
                     random_init: self.random_init,
                     seed,

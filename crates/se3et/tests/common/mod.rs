@@ -28,3 +28,17 @@ pub fn se3et(args: &[&str]) -> (bool, String, String) {
         String::from_utf8_lossy(&out.stderr).into_owned(),
     )
 }
+
+/// Runs `se3et register` on the demo pair with `--method se3et` and `extra` flags.
+pub fn register_demo_se3et(extra: &[&str]) -> (bool, String, String) {
+    let (ref_, src) = (demo("ref.npy"), demo("src.npy"));
+    let mut args = vec![
+        "register",
+        ref_.to_str().unwrap(),
+        src.to_str().unwrap(),
+        "--method",
+        "se3et",
+    ];
+    args.extend_from_slice(extra);
+    se3et(&args)
+}
