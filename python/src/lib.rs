@@ -406,25 +406,11 @@ impl MethodOptions {
     }
 }
 
-/// The rules of [`NetworkOptions::validate`] in the binding's words: a typed error before
-/// anything is loaded.
+/// [`NetworkOptions::validate`] as a `ConfigError`, before anything is loaded.
 fn check_weights(options: &NetworkOptions) -> anyhow::Result<()> {
-    match (
-        &options.config_path,
-        &options.weights_path,
-        options.random_init,
-    ) {
-        (_, Some(_), true) => Err(BindingError::config(
-            "give either weights or random_init=True, not both",
-        )),
-        (Some(config), None, false) => Err(BindingError::config(format!(
-            "config={} needs weights=PATH (safetensors), or random_init=True for smoke tests; \
-             leave out both for the shipped model {}",
-            config.display(),
-            se3et::network::SHIPPED_MODEL
-        ))),
-        _ => Ok(()),
-    }
+    options
+        .validate()
+        .map_err(|error| BindingError::config(error.to_string()))
 }
 
 /// A loaded network shared by many registrations.

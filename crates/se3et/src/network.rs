@@ -155,12 +155,14 @@ impl NetworkOptions {
     /// to the shipped config only).
     pub fn validate(&self) -> anyhow::Result<()> {
         match (&self.config_path, &self.weights_path, self.random_init) {
-            (_, Some(_), true) => {
-                anyhow::bail!("give either --weights or --random-init, not both")
-            }
+            (_, Some(_), true) => anyhow::bail!(
+                "give either weights (--weights, weights=) or random initialisation \
+                 (--random-init, random_init=True), not both"
+            ),
             (Some(config), None, false) => anyhow::bail!(
-                "--config {} needs --weights FILE (or --random-init for smoke tests); leave out \
-                 both for the shipped model {SHIPPED_MODEL}",
+                "the model config {} needs weights (--weights FILE, weights=PATH) or random \
+                 initialisation for smoke tests; leave out both for the shipped model \
+                 {SHIPPED_MODEL}",
                 config.display()
             ),
             _ => Ok(()),

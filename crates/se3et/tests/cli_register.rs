@@ -82,7 +82,8 @@ fn register_reports_incomplete_network_options_missing_files_and_bad_ground_trut
     let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/tiny.toml");
     let (ok, _, stderr) = register_demo_se3et(&["--config", config.to_str().unwrap()]);
     let expected = if cfg!(feature = "network") {
-        "needs --weights FILE (or --random-init for smoke tests); leave out both for the shipped model"
+        "needs weights (--weights FILE, weights=PATH) or random initialisation for smoke tests; \
+         leave out both for the shipped model se3et-i2-synth"
     } else {
         "no network"
     };
