@@ -294,6 +294,41 @@ pub fn read_benchmark_dir(root: &Path) -> Result<Vec<GroundTruthPair>, Registrat
     Ok(pairs)
 }
 
+/// Gives pairs read from a CSV their gt.info information matrices (a CSV carries none): each pair
+/// whose `benchmark` names a list (not `none`) takes the record of `(ref_id, src_id)` in
+/// `<root>/<benchmark>/<scene>/gt.info` (`root` as `gt_logs`, holding `3DMatch/` and
+/// `3DLoMatch/`). Pairs without a list, or absent from their scene's gt.info, keep none. Returns
+/// how many pairs received one.
+///
+/// # Errors
+/// [`RegistrationError::Io`] naming the gt.info file a listed pair needs when it cannot be read,
+/// and the errors of [`read_gt_info`].
+pub fn attach_gt_info(
+    pairs: &mut [GroundTruthPair],
+    root: &Path,
+) -> Result<usize, RegistrationError> {
+    let mut files: BTreeMap<PathBuf, BTreeMap<(usize, usize), Matrix6<f64>>> = BTreeMap::new();
+    let mut attached = 0;
+    for pair in pairs.iter_mut() {
+        let Some(list) = pair.benchmark.as_deref().filter(|b| *b != "none") else {
+            continue;
+        };
+        let path = root.join(list).join(&pair.scene).join("gt.info");
+        if !files.contains_key(&path) {
+            let records = read_gt_info(&path)?
+                .into_iter()
+                .map(|e| ((e.ref_id, e.src_id), e.information))
+                .collect();
+            files.insert(path.clone(), records);
+        }
+        if let Some(information) = files[&path].get(&(pair.ref_id, pair.src_id)) {
+            pair.information = Some(*information);
+            attached += 1;
+        }
+    }
+    Ok(attached)
+}
+
 /// `(1-based line number, text)` of a line.
 type Line<'a> = (usize, &'a str);
 

@@ -7,7 +7,8 @@ use std::path::PathBuf;
 
 use se3et_registration::RegistrationError;
 use se3et_registration::benchmark::{
-    read_benchmark_dir, read_gt_info, read_gt_log, read_gt_overlap, read_pairs_csv, read_scene_dir,
+    attach_gt_info, read_benchmark_dir, read_gt_info, read_gt_log, read_gt_overlap, read_pairs_csv,
+    read_scene_dir,
 };
 use se3et_registration::metrics::{covariance_error, rre_deg, rte_m};
 
@@ -135,6 +136,52 @@ fn sample_pairs_and_kitti_lists_parse_with_their_own_headers() {
             .iter()
             .all(|p| p.overlap.is_none() && p.information.is_none())
     );
+}
+
+#[test]
+fn pair_csv_takes_each_listed_pairs_information_from_its_lists_gt_info() {
+    let Some(dir) = samples(
+        "pair_csv_takes_each_listed_pairs_information_from_its_lists_gt_info",
+        "benchmark_lists/gt_logs",
+    ) else {
+        return;
+    };
+    let gt_logs = dir.join("benchmark_lists/gt_logs");
+    let mut pairs = read_pairs_csv(&dir.join("pairs.csv")).unwrap();
+    assert!(pairs.iter().all(|p| p.information.is_none()));
+    // 8 pairs on the 3DMatch list and 5 on 3DLoMatch; the 2 on neither keep none.
+    assert_eq!(attach_gt_info(&mut pairs, &gt_logs).unwrap(), 13);
+    for p in &pairs {
+        let list = p.benchmark.as_deref().unwrap();
+        assert_eq!(p.information.is_some(), list != "none", "{list} {p:?}");
+        if list == "none" {
+            continue;
+        }
+        let scene = read_scene_dir(&gt_logs.join(list).join(&p.scene)).unwrap();
+        let record = scene
+            .iter()
+            .find(|r| (r.ref_id, r.src_id) == (p.ref_id, p.src_id))
+            .unwrap();
+        assert_eq!(
+            p.information, record.information,
+            "{list} {}-{}",
+            p.ref_id, p.src_id
+        );
+    }
+
+    // A listed pair whose list has no gt.info for its scene: an error naming that file.
+    let mut renamed = pairs.clone();
+    renamed[0].scene = "no-such-scene".into();
+    match attach_gt_info(&mut renamed, &gt_logs) {
+        Err(RegistrationError::Io { path, .. }) => {
+            assert!(
+                path.ends_with("3DMatch/no-such-scene/gt.info"),
+                "{}",
+                path.display()
+            );
+        }
+        other => panic!("expected an I/O error, got {other:?}"),
+    }
 }
 
 fn temp_file(name: &str, contents: &str) -> (tempfile::TempDir, PathBuf) {

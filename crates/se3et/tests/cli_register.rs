@@ -223,6 +223,63 @@ fn eval_runs_a_pair_csv_with_rotations_skips_absent_fragments_and_writes_tables(
 }
 
 #[test]
+fn eval_with_gt_info_reports_the_covariance_recall_of_the_listed_pairs() {
+    let dir = tempfile::tempdir().unwrap();
+    let (pairs, fragments) = demo_benchmark(dir.path(), &[6]);
+    let gt_logs = dir.path().join("gt_logs");
+    let scene = gt_logs.join("3DMatch/demo-scene");
+    std::fs::create_dir_all(&scene).unwrap();
+    let eval = |record: &str, out: &str| {
+        let identity: String = (0..6)
+            .map(|r| {
+                let row: Vec<&str> = (0..6).map(|c| if r == c { "1" } else { "0" }).collect();
+                row.join(" ") + "\n"
+            })
+            .collect();
+        std::fs::write(scene.join("gt.info"), format!("{record}\n{identity}")).unwrap();
+        let out = dir.path().join(out);
+        let (ok, stdout, stderr) = se3et(&[
+            "eval",
+            "--pairs",
+            pairs.to_str().unwrap(),
+            "--fragments",
+            fragments.to_str().unwrap(),
+            "--gt-info",
+            gt_logs.to_str().unwrap(),
+            "--output",
+            out.to_str().unwrap(),
+        ]);
+        assert!(ok, "{stderr}");
+        let trials: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("pairs.json")).unwrap())
+                .unwrap();
+        (stdout, stderr, trials[0]["covariance_error"].clone())
+    };
+    // The pair's record: its covariance error is measured and the RR column filled.
+    let (stdout, stderr, error) = eval("0 6 10", "out");
+    assert!(
+        stderr.contains("1 of 1 pairs have a gt.info record"),
+        "{stderr}"
+    );
+    assert!(error.as_f64().is_some_and(|e| e < 0.04), "{error}");
+    assert!(
+        stdout.contains("| 3DMatch / demo-scene | 1 | 1/1 | 100.0 | 100.0 |"),
+        "{stdout}"
+    );
+    // Another pair's record only: no covariance error, RR left blank.
+    let (stdout, stderr, error) = eval("0 7 10", "out2");
+    assert!(
+        stderr.contains("0 of 1 pairs have a gt.info record"),
+        "{stderr}"
+    );
+    assert!(error.is_null(), "{error}");
+    assert!(
+        stdout.contains("| 3DMatch / demo-scene | 1 | 1/1 | 100.0 | – |"),
+        "{stdout}"
+    );
+}
+
+#[test]
 fn the_facade_registers_with_fpfh_and_reports_the_network_method_as_unavailable() {
     let ref_ = se3et::cloud::io::read(demo("ref.npy")).unwrap();
     let src = se3et::cloud::io::read(demo("src.npy")).unwrap();

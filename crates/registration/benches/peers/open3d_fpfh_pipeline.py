@@ -13,7 +13,9 @@ default settings:
   TransformationEstimationPointToPoint(False), ransac_n=3,
   [CorrespondenceCheckerBasedOnEdgeLength(0.9), CorrespondenceCheckerBasedOnDistance(0.075)],
   RANSACConvergenceCriteria(100000, 0.999)), seeded per trial (o3d.utility.random.seed).
-A trial succeeds when RRE < 15 deg and RTE < 0.3 m against the trial's ground truth.
+A trial succeeds when RRE < 15 deg and RTE < 0.3 m against the trial's ground truth; where the
+trial carries its pair's gt.info matrix (`se3et eval --gt-info`), the covariance error and the
+gt.info RR are computed as se3et's `metrics::covariance_error` does.
 Writes OUT_DIR/open3d_pairs.csv and prints a Markdown comparison with the se3et results given.
 """
 
@@ -55,6 +57,26 @@ def rre_rte(est, gt):
     return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))), float(np.linalg.norm(gt[:3, 3] - est[:3, 3]))
 
 
+def covariance_error(est, gt, information):
+    """3DMatch pose error: dT = gt^-1 est, er = [dt, q_xyz] (w >= 0), er' S er / S[0, 0]."""
+    delta = np.linalg.inv(gt) @ est
+    u, _, vt = np.linalg.svd(delta[:3, :3])
+    rot = u @ np.diag([1.0, 1.0, np.linalg.det(u @ vt)]) @ vt
+    w = np.sqrt(max(0.0, 1.0 + np.trace(rot))) / 2.0
+    if w > 1e-6:
+        xyz = np.array([rot[2, 1] - rot[1, 2], rot[0, 2] - rot[2, 0], rot[1, 0] - rot[0, 1]]) / (4.0 * w)
+    else:
+        # A half turn: the axis from the largest diagonal entry.
+        k = int(np.argmax(np.diag(rot)))
+        xyz = np.zeros(3)
+        xyz[k] = np.sqrt(max(0.0, 1.0 + 2.0 * rot[k, k] - np.trace(rot))) / 2.0
+        for j in range(3):
+            if j != k:
+                xyz[j] = (rot[j, k] + rot[k, j]) / (4.0 * xyz[k])
+    er = np.concatenate([delta[:3, 3], xyz])
+    return float(er @ information @ er / information[0, 0])
+
+
 def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("trials")
@@ -87,9 +109,11 @@ def main():
             reg.RANSACConvergenceCriteria(100000, 0.999))
         ms = (time.perf_counter() - start) * 1e3
         rre, rte = rre_rte(np.asarray(result.transformation), gt)
+        info = t.get("information")
+        cov = None if info is None else covariance_error(np.asarray(result.transformation), gt, np.array(info))
         rows.append({"scene": t["scene"], "ref_id": t["ref_id"], "src_id": t["src_id"], "trial": t["trial"],
                      "benchmark": t["benchmark"], "success": rre < 15.0 and rte < 0.3, "rre_deg": rre, "rte_m": rte,
-                     "fitness": result.fitness, "time_ms": ms})
+                     "covariance_error": cov, "fitness": result.fitness, "time_ms": ms})
     with open(os.path.join(out_dir, "open3d_pairs.csv"), "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(rows[0].keys()))
         writer.writeheader()
@@ -124,9 +148,10 @@ def main():
 
 def print_protocols(rows):
     """Open3D's successes per benchmark list and protocol (trial 0 as given, the others rotated),
-    with the mean RRE / RTE of the successes, as the blocks of `se3et eval`."""
-    print("\n| Open3D: list / protocol | success | mean RRE deg / RTE m of successes | median ms |")
-    print("| --- | --- | --- | --- |")
+    the gt.info RR (non-consecutive pairs, covariance error < 0.2^2) where every trial has its
+    matrix, and the mean RRE / RTE of the successes, as the blocks of `se3et eval`."""
+    print("\n| Open3D: list / protocol | success | RR % (gt.info) | mean RRE deg / RTE m of successes | median ms |")
+    print("| --- | --- | --- | --- | --- |")
     for bench in sorted({r["benchmark"] for r in rows}):
         for protocol, keep in (("original", lambda t: t == 0), ("rotated", lambda t: t > 0)):
             sel = [r for r in rows if r["benchmark"] == bench and keep(r["trial"])]
@@ -136,7 +161,10 @@ def print_protocols(rows):
             errors = (f"{np.mean([r['rre_deg'] for r in ok]):.2f} / {np.mean([r['rte_m'] for r in ok]):.3f}"
                       if ok else "-")
             median = np.median([r["time_ms"] for r in sel])
-            print(f"| {bench} / {protocol} | {len(ok)}/{len(sel)} | {errors} | {median:.0f} |")
+            counted = [r for r in sel if r["src_id"] > r["ref_id"] + 1]
+            rr = (f"{100.0 * np.mean([r['covariance_error'] < 0.04 for r in counted]):.1f}"
+                  if counted and all(r["covariance_error"] is not None for r in sel) else "-")
+            print(f"| {bench} / {protocol} | {len(ok)}/{len(sel)} | {rr} | {errors} | {median:.0f} |")
 
 
 if __name__ == "__main__":

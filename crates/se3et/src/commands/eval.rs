@@ -19,7 +19,9 @@ use rand::rngs::StdRng;
 use serde::Serialize;
 
 use se3et::geometry::so3;
-use se3et::registration::benchmark::{GroundTruthPair, read_benchmark_dir, read_pairs_csv};
+use se3et::registration::benchmark::{
+    GroundTruthPair, attach_gt_info, read_benchmark_dir, read_pairs_csv,
+};
 use se3et::registration::metrics::{
     INLIER_RADIUS_3DMATCH_M, ThreeDMatchPairEvaluation, covariance_error, inlier_ratio, rre_deg,
     rte_m, summarize_3dmatch,
@@ -58,6 +60,11 @@ pub struct Args {
     /// Benchmark directory holding `<scene>/gt.log` and `gt.info` (e.g. `.../gt_logs/3DMatch`).
     #[arg(long)]
     pub benchmark: Option<PathBuf>,
+    /// (with --pairs) root of the benchmark lists' `<list>/<scene>/gt.info` (e.g.
+    /// `.../benchmark_lists/gt_logs`): each pair takes its information matrix from the list of
+    /// its `benchmark` column, so that RR (gt.info) is reported for them.
+    #[arg(long, requires = "pairs")]
+    pub gt_info: Option<PathBuf>,
     /// Fragments root: `<root>/<scene>/cloud_bin_<k>.{npy,ply,pcd,pth}` (official: `data/3DMatch/data/test`).
     #[arg(long)]
     pub fragments: PathBuf,
@@ -125,6 +132,9 @@ pub struct TrialRecord {
     pub inlier_ratio: f64,
     /// gt.info covariance error (null without gt.info).
     pub covariance_error: Option<f64>,
+    /// The pair's gt.info information matrix (null without gt.info), for peers scoring their own
+    /// estimates of the same trial (in the unrotated frame, as `covariance_error` uses it).
+    pub information: Option<[[f64; 6]; 6]>,
     /// RRE < 15 deg and RTE < 0.3 m.
     pub success: bool,
     /// The method's reliability flag.
@@ -188,6 +198,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         pairs.truncate(limit);
     }
     anyhow::ensure!(!pairs.is_empty(), "no pairs selected");
+    if let Some(root) = &args.gt_info {
+        let attached = attach_gt_info(&mut pairs, root)
+            .with_context(|| format!("reading gt.info under {}", root.display()))?;
+        writeln!(
+            std::io::stderr(),
+            "{attached} of {} pairs have a gt.info record under {}",
+            pairs.len(),
+            root.display()
+        )?;
+    }
     anyhow::ensure!(
         args.poses.is_empty() || args.method.method == MethodArg::Se3et,
         "--poses chooses among the learned method's estimators: it needs --method se3et"
@@ -329,6 +349,9 @@ fn run_trial(
         rte_m: f64::NAN,
         inlier_ratio: 0.0,
         covariance_error: None,
+        information: pair
+            .information
+            .map(|m| std::array::from_fn(|r| std::array::from_fn(|c| m[(r, c)]))),
         success: false,
         reliable: false,
         num_correspondences: 0,
