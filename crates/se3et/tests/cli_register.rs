@@ -118,7 +118,7 @@ fn register_reports_incomplete_network_options_missing_files_and_bad_ground_trut
 
 /// The acceptance test of the shipped model: `--method se3et` and nothing else registers the
 /// demo pair as given (the benchmark's success: RRE < 15°, RTE < 0.3 m). Its model card
-/// (`models/se3et-i2-synth/MODEL_CARD.md`) says where it still fails (this pair rotated).
+/// (`models/se3et-i2-synth/MODEL_CARD.md`) has its results on all the real pairs.
 #[cfg(feature = "network")]
 #[test]
 fn the_shipped_model_registers_the_demo_pair_with_no_model_flag() {
