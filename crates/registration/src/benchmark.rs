@@ -227,10 +227,7 @@ pub fn read_scene_dir(dir: &Path) -> Result<Vec<GroundTruthPair>, RegistrationEr
         .unwrap_or_default();
     let log = read_gt_log(&dir.join("gt.log"))?;
     let info_path = dir.join("gt.info");
-    let info: BTreeMap<(usize, usize), Matrix6<f64>> = read_gt_info(&info_path)?
-        .into_iter()
-        .map(|e| ((e.ref_id, e.src_id), e.information))
-        .collect();
+    let info = gt_info_table(&info_path)?;
     let overlap_path = dir.join("gt_overlap.log");
     let overlap: BTreeMap<(usize, usize), f64> = if overlap_path.exists() {
         read_gt_overlap(&overlap_path)?
@@ -315,11 +312,8 @@ pub fn attach_gt_info(
         };
         let path = root.join(list).join(&pair.scene).join("gt.info");
         if !files.contains_key(&path) {
-            let records = read_gt_info(&path)?
-                .into_iter()
-                .map(|e| ((e.ref_id, e.src_id), e.information))
-                .collect();
-            files.insert(path.clone(), records);
+            let table = gt_info_table(&path)?;
+            files.insert(path.clone(), table);
         }
         if let Some(information) = files[&path].get(&(pair.ref_id, pair.src_id)) {
             pair.information = Some(*information);
@@ -327,6 +321,14 @@ pub fn attach_gt_info(
         }
     }
     Ok(attached)
+}
+
+/// A gt.info file as a table from `(ref_id, src_id)` to its information matrix.
+fn gt_info_table(path: &Path) -> Result<BTreeMap<(usize, usize), Matrix6<f64>>, RegistrationError> {
+    Ok(read_gt_info(path)?
+        .into_iter()
+        .map(|e| ((e.ref_id, e.src_id), e.information))
+        .collect())
 }
 
 /// `(1-based line number, text)` of a line.
