@@ -21,7 +21,7 @@ use se3et::cloud::CloudError;
 use se3et::cloud::voxel::{VoxelMode, voxel_subsample_points};
 use se3et::data::DataError;
 use se3et::model::ModelError;
-use se3et::network::NetworkOptions;
+use se3et::network::{LoadedNetwork, NetworkOptions};
 use se3et::registration::RegistrationError;
 use se3et::registration::benchmark::{GroundTruthPair, read_pairs_csv};
 use se3et::registration::metrics::{INLIER_RADIUS_3DMATCH_M, inlier_ratio, rre_deg, rte_m};
@@ -413,18 +413,12 @@ fn check_weights(options: &NetworkOptions) -> anyhow::Result<()> {
         .map_err(|error| BindingError::config(error.to_string()))
 }
 
-/// A loaded network shared by many registrations.
-struct LoadedModel {
-    model: se3et::model::se3et::Se3et,
-    device: se3et::model::burn::tensor::Device,
-}
-
 /// Registers with `options`; the se3et method uses `model` when given (one load for many pairs).
 fn register_with(
     ref_: &PointCloud,
     src: &PointCloud,
     options: &MethodOptions,
-    model: Option<&LoadedModel>,
+    model: Option<&LoadedNetwork>,
 ) -> anyhow::Result<se3et::RegistrationResult> {
     match (options, model) {
         (MethodOptions::Fpfh(config), _) => Ok(se3et::register(
@@ -435,9 +429,7 @@ fn register_with(
                 fpfh: (**config).clone(),
             },
         )?),
-        (MethodOptions::Se3et(o), Some(m)) => {
-            se3et::network::register_with_model(&m.model, &m.device, ref_, src, o)
-        }
+        (MethodOptions::Se3et(o), Some(m)) => m.register(ref_, src, o),
         (MethodOptions::Se3et(o), None) => se3et::network::register_se3et(ref_, src, o),
     }
 }
@@ -586,7 +578,7 @@ fn run_registration(
     ref_: &Bound<'_, PyAny>,
     src: &Bound<'_, PyAny>,
     options: MethodOptions,
-    model: Option<&LoadedModel>,
+    model: Option<&LoadedNetwork>,
 ) -> PyResult<RegistrationResult> {
     let ref_cloud = cloud_from(py, ref_, "ref")?;
     let src_cloud = cloud_from(py, src, "src")?;
@@ -733,7 +725,7 @@ fn evaluate_one(
     fragments: &Path,
     pair: PairSpec,
     options: &MethodOptions,
-    model: Option<&LoadedModel>,
+    model: Option<&LoadedNetwork>,
 ) -> PairRecord {
     let seed = se3et::trial_seed(
         options.seed(),
@@ -815,12 +807,12 @@ fn evaluate_pair(
 /// The SE3ET network, loaded once for many registrations.
 #[pyclass(frozen, module = "se3et")]
 struct Model {
-    loaded: Mutex<LoadedModel>,
+    loaded: Mutex<LoadedNetwork>,
     options: NetworkOptions,
 }
 
 impl Model {
-    fn with_model<T>(&self, f: impl FnOnce(&LoadedModel) -> T) -> PyResult<T> {
+    fn with_model<T>(&self, f: impl FnOnce(&LoadedNetwork) -> T) -> PyResult<T> {
         let guard = self
             .loaded
             .lock()
@@ -854,9 +846,7 @@ impl Model {
         let load_options = options.clone();
         let loaded = compute(py, move || {
             check_weights(&load_options)?;
-            let device = se3et::model::default_device();
-            let model = se3et::network::load_model(&load_options, &device)?;
-            Ok(LoadedModel { model, device })
+            LoadedNetwork::load(&load_options)
         })?;
         Ok(Self {
             loaded: Mutex::new(loaded),

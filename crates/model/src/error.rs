@@ -65,15 +65,15 @@ pub enum ModelError {
 
     /// A frozen, geometry-derived table in the weights differs from the recomputed one.
     #[error(
-        "weights {path}: frozen table {key} differs from the recomputed one (max |diff| {max_abs_diff})"
+        "weights {path}: frozen table {key} does not match the model config ({difference}): weights of another config?"
     )]
     DerivedTableMismatch {
         /// The weights file.
         path: PathBuf,
         /// The official key of the table.
         key: String,
-        /// The largest absolute difference found.
-        max_abs_diff: f64,
+        /// How: its shape, its dtype, or the largest absolute difference of its values.
+        difference: String,
     },
 
     /// An input to the network is unusable (empty, too small, not finite, inconsistent).

@@ -344,13 +344,17 @@ pub fn verify_derived_tables(
         let Ok(stored) = view.tensor(&table.key) else {
             continue;
         };
-        let mismatch = |max_abs_diff: f64| ModelError::DerivedTableMismatch {
+        let mismatch = |difference: String| ModelError::DerivedTableMismatch {
             path: source.to_path_buf(),
             key: table.key.clone(),
-            max_abs_diff,
+            difference,
         };
         if stored.shape() != table.shape.as_slice() {
-            return Err(mismatch(f64::INFINITY));
+            return Err(mismatch(format!(
+                "shape {:?} in the file, {:?} for the config",
+                stored.shape(),
+                table.shape
+            )));
         }
         let max_abs_diff = match (&table.values, stored.dtype()) {
             (DerivedValues::F32(expected), Dtype::F32) => {
@@ -378,10 +382,10 @@ pub fn verify_derived_tables(
                     (i64::from_le_bytes(raw) - e).unsigned_abs() as f64
                 })
                 .fold(0.0, f64::max),
-            _ => f64::INFINITY,
+            (_, dtype) => return Err(mismatch(format!("dtype {dtype:?} in the file"))),
         };
         if max_abs_diff > 0.0 {
-            return Err(mismatch(max_abs_diff));
+            return Err(mismatch(format!("max |diff| {max_abs_diff}")));
         }
     }
     Ok(())

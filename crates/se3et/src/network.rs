@@ -208,18 +208,68 @@ pub fn register_se3et_poses(
     options: &NetworkOptions,
     poses: Option<&[PoseChoice]>,
 ) -> anyhow::Result<Vec<RegistrationResult>> {
-    let device = se3et_model::default_device();
     let start = Instant::now();
-    let model = load_model(options, &device)?;
+    let network = LoadedNetwork::load(options)?;
     let load_ms = start.elapsed().as_secs_f64() * 1e3;
-    let config_choice = [PoseChoice::of_config(&model.config().pose)];
-    let poses = poses.unwrap_or(&config_choice);
-    let mut results = register_with_model_poses(&model, &device, ref_, src, options, poses)?;
+    let mut results = network.register_poses(ref_, src, options, poses)?;
     for result in &mut results {
         result.timings_ms.insert("load".to_string(), load_ms);
         *result.timings_ms.entry("total".to_string()).or_default() += load_ms;
     }
     Ok(results)
+}
+
+/// A network loaded once ([`load_model`]) on the default device, for many registrations.
+pub struct LoadedNetwork {
+    /// The network.
+    pub model: Se3et,
+    /// The device it runs on.
+    pub device: Device,
+}
+
+impl LoadedNetwork {
+    /// Loads the model of `options` (its `seed` draws the weights of `random_init`).
+    ///
+    /// # Errors
+    /// As [`load_model`].
+    pub fn load(options: &NetworkOptions) -> anyhow::Result<Self> {
+        let device = se3et_model::default_device();
+        let model = load_model(options, &device)?;
+        Ok(Self { model, device })
+    }
+
+    /// [`register_with_model_poses`] on this network, or with its config's estimator alone
+    /// when `poses` is `None`; of `options` only the input scale, profiling and the seed named
+    /// in a random-weights warning are read (the model is this one), and `timings_ms` has no
+    /// `load`.
+    ///
+    /// # Errors
+    /// As [`register_with_model_poses`].
+    pub fn register_poses(
+        &self,
+        ref_: &PointCloud,
+        src: &PointCloud,
+        options: &NetworkOptions,
+        poses: Option<&[PoseChoice]>,
+    ) -> anyhow::Result<Vec<RegistrationResult>> {
+        let config_choice = [PoseChoice::of_config(&self.model.config().pose)];
+        let poses = poses.unwrap_or(&config_choice);
+        register_with_model_poses(&self.model, &self.device, ref_, src, options, poses)
+    }
+
+    /// [`register_se3et`] on this network: the config's estimator, `timings_ms` without
+    /// `load` (`total` is this call's).
+    ///
+    /// # Errors
+    /// Clouds too small for the pyramid, or no correspondence surviving fine matching.
+    pub fn register(
+        &self,
+        ref_: &PointCloud,
+        src: &PointCloud,
+        options: &NetworkOptions,
+    ) -> anyhow::Result<RegistrationResult> {
+        Ok(self.register_poses(ref_, src, options, None)?.remove(0))
+    }
 }
 
 impl PoseChoice {
@@ -230,24 +280,6 @@ impl PoseChoice {
             PoseEstimator::Ransac => Self::Ransac(pose.ransac_num_correspondences),
         }
     }
-}
-
-/// [`register_se3et`] with a model already loaded (by [`load_model`] with the same `options`),
-/// so that many pairs share one load; `timings_ms` has no `load`, and `total` is this call's.
-/// The pose is the model config's estimator.
-///
-/// # Errors
-/// Clouds too small for the pyramid, or no correspondence surviving fine matching.
-pub fn register_with_model(
-    model: &Se3et,
-    device: &Device,
-    ref_: &PointCloud,
-    src: &PointCloud,
-    options: &NetworkOptions,
-) -> anyhow::Result<RegistrationResult> {
-    let choice = PoseChoice::of_config(&model.config().pose);
-    let mut results = register_with_model_poses(model, device, ref_, src, options, &[choice])?;
-    Ok(results.remove(0))
 }
 
 /// One network forward, then one result per estimator of `poses` on its fine correspondences
@@ -659,16 +691,16 @@ mod tests {
         let ref_ = demo_crop("ref.npy", 1500);
         let src = demo_crop("src.npy", 1500);
         let options = tiny_options();
-        let device = se3et_model::default_device();
-        let model = load_model(&options, &device).unwrap();
-        let plain = register_with_model(&model, &device, &ref_, &src, &options).unwrap();
+        let network = LoadedNetwork::load(&options).unwrap();
+        let (model, device) = (&network.model, &network.device);
+        let plain = network.register(&ref_, &src, &options).unwrap();
         let poses = [
             PoseChoice::Ransac(50),
             PoseChoice::Lgr,
             PoseChoice::Ransac(5000),
         ];
         let results =
-            register_with_model_poses(&model, &device, &ref_, &src, &options, &poses).unwrap();
+            register_with_model_poses(model, device, &ref_, &src, &options, &poses).unwrap();
         assert_eq!(results.len(), 3);
         assert_eq!(results[1].ref_from_src, plain.ref_from_src);
         assert_eq!(results[1].inlier_ratio, plain.inlier_ratio);
@@ -685,10 +717,10 @@ mod tests {
             plain.num_correspondences
         );
         let again =
-            register_with_model_poses(&model, &device, &ref_, &src, &options, &poses).unwrap();
+            register_with_model_poses(model, device, &ref_, &src, &options, &poses).unwrap();
         for (a, b) in results.iter().zip(&again) {
             assert_eq!(a.ref_from_src, b.ref_from_src, "seeded RANSAC repeats");
         }
-        assert!(register_with_model_poses(&model, &device, &ref_, &src, &options, &[]).is_err());
+        assert!(register_with_model_poses(model, device, &ref_, &src, &options, &[]).is_err());
     }
 }

@@ -391,7 +391,8 @@ fn eval_with_poses_reports_each_estimator_from_one_forward_and_refuses_them_for_
     let csv = std::fs::read_to_string(out.join("pairs.csv")).unwrap();
     assert!(csv.lines().nth(2).unwrap().contains(",0,lgr,"), "{csv}");
 
-    // The sweep's LGR entry is the plain run's estimate, bit for bit.
+    // The sweep's LGR entry is the plain run's estimate, bit for bit: eval loads the network
+    // once, its random weights drawn from eval's --seed (0); LGR itself draws nothing.
     let json = dir.path().join("plain.json");
     let (ok, _, stderr) = se3et(&[
         "register",
@@ -403,7 +404,7 @@ fn eval_with_poses_reports_each_estimator_from_one_forward_and_refuses_them_for_
         config.to_str().unwrap(),
         "--random-init",
         "--seed",
-        &trials[1]["seed"].to_string(),
+        "0",
         "--json",
         json.to_str().unwrap(),
     ]);
@@ -418,6 +419,24 @@ fn eval_with_poses_reports_each_estimator_from_one_forward_and_refuses_them_for_
     assert!(!ok && stderr.contains("ransac-N"), "{stderr}");
     let (ok, _, stderr) = eval("se3et", "ransac-500,lgr,ransac-500");
     assert!(!ok && stderr.contains("`ransac-500` twice"), "{stderr}");
+
+    // Weights that do not load stop the run before its first trial, naming the file.
+    let absent = dir.path().join("absent.safetensors");
+    let (ok, _, stderr) = se3et(&[
+        "eval",
+        "--pairs",
+        pairs.to_str().unwrap(),
+        "--fragments",
+        fragments.to_str().unwrap(),
+        "--method",
+        "se3et",
+        "--weights",
+        absent.to_str().unwrap(),
+        "--output",
+        dir.path().join("absent-out").to_str().unwrap(),
+    ]);
+    assert!(!ok && stderr.contains("absent.safetensors"), "{stderr}");
+    assert!(!dir.path().join("absent-out").exists());
 }
 
 /// `(RRE, RTE, voxel)` of `se3et register` with default flags on `ref`, `src` and `gt`.

@@ -1,5 +1,6 @@
 //! `se3et train`: a few steps of the tiny smoke config, `--stop-at` then `--resume`, the run's
-//! weights used by `se3et register`, SIGTERM handling, and refusing a non-empty run directory.
+//! weights used by `se3et register`, SIGTERM handling, refusing a non-empty run directory, and
+//! fine-tuning the shipped model.
 
 mod common;
 
@@ -120,4 +121,58 @@ fn sigterm_finishes_the_step_and_writes_a_checkpoint() {
     let step = state["step"].as_u64().unwrap() as usize;
     assert!((1..1000).contains(&step), "{state}");
     assert_eq!(step_lines(&run).len(), step);
+}
+
+/// Fine-tuning the shipped model: `--init-weights` starts the run from its weights (the
+/// step-0 checkpoint holds them bit for bit); with a config they do not fit, the error names the
+/// weights file and the run directory stays empty for the next try.
+#[test]
+fn train_with_init_weights_fine_tunes_the_shipped_model() {
+    let dir = tempfile::tempdir().unwrap();
+    let shipped = workspace().join("models/se3et-i2-synth");
+    let weights = shipped.join("model.safetensors");
+    let config = dir.path().join("fine_tune.toml");
+    let tiny = std::fs::read_to_string(tiny_config()).unwrap();
+    let model_line = format!("model = {:?}", shipped.join("model.toml"));
+    assert!(tiny.contains("model = \"../tiny.toml\""));
+    std::fs::write(
+        &config,
+        tiny.replace("model = \"../tiny.toml\"", &model_line),
+    )
+    .unwrap();
+    let run = dir.path().join("run");
+    let (ok, stdout, stderr) = se3et(&[
+        "train",
+        "--config",
+        config.to_str().unwrap(),
+        "--out",
+        run.to_str().unwrap(),
+        "--init-weights",
+        weights.to_str().unwrap(),
+        "--stop-at",
+        "0",
+    ]);
+    assert!(ok, "{stderr}");
+    assert!(stdout.contains("stopped after step 0"), "{stdout}");
+    assert!(
+        std::fs::read(run.join("model.safetensors")).unwrap() == std::fs::read(&weights).unwrap(),
+        "the run does not start from the shipped weights"
+    );
+
+    let wrong = dir.path().join("wrong");
+    let (ok, _, stderr) = se3et(&[
+        "train",
+        "--config",
+        &tiny_config(),
+        "--out",
+        wrong.to_str().unwrap(),
+        "--init-weights",
+        weights.to_str().unwrap(),
+    ]);
+    assert!(!ok);
+    assert!(
+        stderr.contains("se3et-i2-synth/model.safetensors") && stderr.contains("shape"),
+        "{stderr}"
+    );
+    assert!(std::fs::read_dir(&wrong).unwrap().next().is_none());
 }

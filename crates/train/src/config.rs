@@ -152,6 +152,17 @@ impl Default for ValidationConfig {
     }
 }
 
+/// `[init]`: the weights a fresh run starts from instead of the seed's random draw (fine-tuning).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct InitConfig {
+    /// Official-key safetensors of a model of the same shape as the run's model config (e.g.
+    /// `models/se3et-i2-synth/model.safetensors` with `model = "models/se3et-i2-synth/model.toml"`).
+    /// Only the weights are taken: the optimiser starts fresh, the schedule from step 0, and the
+    /// neighbour limits are calibrated on the run's own data as in any fresh run.
+    pub weights: PathBuf,
+}
+
 /// `[checkpoint]`: how often the run is saved (always also at the end and on interruption).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -178,6 +189,9 @@ pub struct TrainConfig {
     pub steps: usize,
     /// The model config.
     pub model: ModelSource,
+    /// Start from trained weights (`None`: random weights drawn from `seed`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init: Option<InitConfig>,
     /// Neighbour-limit calibration on the training data at the start of a fresh run (reference:
     /// keep ratio 0.8, 2000 points per stage).
     #[serde(default)]
@@ -286,6 +300,9 @@ impl TrainConfig {
             }
             PairSource::SynthDir { dir } => *dir = absolute(base, dir),
             PairSource::SyntheticIndoor { .. } | PairSource::SyntheticOutdoor { .. } => {}
+        }
+        if let Some(init) = &mut self.init {
+            init.weights = absolute(base, &init.weights);
         }
         if let Some(real) = &mut self.validation.real {
             real.pairs = absolute(base, &real.pairs);

@@ -79,18 +79,31 @@ struct Accumulated {
 /// concurrently in one process (tests) still get the weights of their seed.
 static INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
-/// A model with freshly drawn parameters, drawn while holding [`INIT`] (after seeding the
-/// device with `seed`, when given): a resumed trainer draws too, before its checkpoint
-/// replaces the values, and those draws must not fall between another trainer's seed and its
-/// parameters.
-fn init_model(model_config: &Se3etConfig, device: &Device, seed: Option<u64>) -> Result<Se3et> {
+/// Where a model's starting parameters come from.
+enum Start<'a> {
+    /// Drawn after seeding the device (a fresh run).
+    Seed(u64),
+    /// Drawn unseeded, then replaced by the checkpoint's records (a resumed run).
+    Checkpoint,
+    /// Drawn unseeded, then replaced by these official-key weights (`[init]`).
+    Weights(&'a Path),
+}
+
+/// A model built while holding [`INIT`]: every way of building it draws parameters first (a
+/// load or a resume too, before the values are replaced), and those draws must not fall
+/// between another trainer's seed and its parameters.
+fn init_model(model_config: &Se3etConfig, device: &Device, start: Start<'_>) -> Result<Se3et> {
     let _guard = INIT
         .lock()
         .unwrap_or_else(std::sync::PoisonError::into_inner);
-    if let Some(seed) = seed {
-        device.seed(seed);
-    }
-    Ok(Se3et::init(model_config, device)?)
+    Ok(match start {
+        Start::Seed(seed) => {
+            device.seed(seed);
+            Se3et::init(model_config, device)?
+        }
+        Start::Checkpoint => Se3et::init(model_config, device)?,
+        Start::Weights(path) => Se3et::load(model_config, path, device)?,
+    })
 }
 
 /// A training run in its run directory.
@@ -219,8 +232,9 @@ fn calibrate(
 
 impl Trainer {
     /// Starts a fresh run of `config` in `run_dir` (created; must be empty): calibrates the
-    /// neighbour limits on the training data, writes `train.toml` and `model.toml`, initialises
-    /// the model from the seed, prepares the validation sets and writes the step-0 checkpoint.
+    /// neighbour limits on the training data, initialises the model from the seed or loads the
+    /// `[init]` weights, writes `train.toml` and `model.toml`, prepares the validation sets and
+    /// writes the step-0 checkpoint.
     ///
     /// # Errors
     /// [`TrainError::RunDirNotEmpty`], and the errors of the data, the model and the checkpoint.
@@ -236,14 +250,19 @@ impl Trainer {
         let mut model_config = config.model_config()?.clone();
         model_config.neighbors.neighbor_limits = calibrate(&config, &mut data, &model_config)?;
         tracing::info!(limits = ?model_config.neighbors.neighbor_limits, "calibrated neighbour limits");
+        let device = Device::flex().autodiff();
+        // Before any file is written: weights that do not fit leave the run directory reusable.
+        let start = match &config.init {
+            Some(init) => Start::Weights(&init.weights),
+            None => Start::Seed(config.seed),
+        };
+        let model = init_model(&model_config, &device, start)?;
         let config_text = config.to_toml_string()?;
         checkpoint::write_atomic(&run_dir.join(TRAIN_CONFIG_FILE), config_text.as_bytes())?;
         checkpoint::write_atomic(
             &run_dir.join(MODEL_CONFIG_FILE),
             model_config.to_toml_string()?.as_bytes(),
         )?;
-        let device = Device::flex().autodiff();
-        let model = init_model(&model_config, &device, Some(config.seed))?;
         let meta = CheckpointState {
             format: checkpoint::FORMAT.into(),
             version: checkpoint::VERSION,
@@ -314,7 +333,7 @@ impl Trainer {
             });
         }
         let device = Device::flex().autodiff();
-        let model = init_model(&model_config, &device, None)?;
+        let model = init_model(&model_config, &device, Start::Checkpoint)?;
         let (model, optimizer) = checkpoint::load_records(run_dir, &state, model, adam(&config))?;
         let data = TrainingData::new(&config)?;
         let (step, lr) = (state.step, state.lr);

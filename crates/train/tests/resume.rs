@@ -201,3 +201,93 @@ fn a_config_read_through_a_relative_path_resolves_its_paths_absolutely() {
         .unwrap();
     assert_eq!(again.data.source, config.data.source);
 }
+
+/// `[init] weights`: a fresh run starts from the given weights (here another run's trained
+/// ones), not from its seed's draw; weights that do not fit are a typed error naming the file,
+/// raised before anything is written to the run directory, so the same directory takes the
+/// next try.
+#[test]
+fn a_run_with_init_weights_starts_from_them_and_bad_ones_leave_the_run_directory_reusable() {
+    let never = AtomicBool::new(false);
+    let dir = tempfile::tempdir().unwrap();
+    let trained = dir.path().join("trained");
+    let mut a = Trainer::create(small_config(2), &trained).unwrap();
+    a.run(None, &never, &mut Quiet).unwrap();
+    drop(a);
+    let weights_of = |run: &Path| std::fs::read(run.join(WEIGHTS_FILE)).unwrap();
+    let seeded = dir.path().join("seeded");
+    Trainer::create(small_config(2), &seeded).unwrap();
+    assert!(
+        weights_of(&trained) != weights_of(&seeded),
+        "training did not move the weights"
+    );
+
+    let tuned = dir.path().join("tuned");
+    let with_init = |weights: &Path| TrainConfig {
+        init: Some(se3et_train::config::InitConfig {
+            weights: weights.to_path_buf(),
+        }),
+        ..small_config(2)
+    };
+    let garbage = dir.path().join("not-weights.safetensors");
+    std::fs::write(&garbage, b"\x08\x00\x00\x00\x00\x00\x00\x00{}").unwrap();
+    let wide = dir.path().join("wide.safetensors");
+    let mut wide_config = small_config(2).model_config().unwrap().clone();
+    wide_config.backbone.init_dim *= 2;
+    wide_config.geotransformer.input_dim *= 2;
+    se3et_model::se3et::Se3et::init(&wide_config, &burn::tensor::Device::flex())
+        .unwrap()
+        .save(&wide)
+        .unwrap();
+    for (bad, absent) in [
+        (dir.path().join("absent.safetensors"), true),
+        (garbage, false),
+        (wide, false),
+    ] {
+        let err = Trainer::create(with_init(&bad), &tuned).err().unwrap();
+        assert!(matches!(err, TrainError::Model(_)), "{err}");
+        let name = bad.file_name().unwrap().to_str().unwrap();
+        assert!(err.to_string().contains(name), "{name}: {err}");
+        assert!(
+            std::fs::read_dir(&tuned).map_or(absent, |mut d| d.next().is_none()),
+            "{name} left files in the run directory"
+        );
+    }
+
+    let mut b = Trainer::create(with_init(&trained.join(WEIGHTS_FILE)), &tuned).unwrap();
+    assert!(
+        weights_of(&tuned) == weights_of(&trained),
+        "the step-0 weights are not the init weights"
+    );
+    assert_eq!(
+        b.run(None, &never, &mut Quiet).unwrap(),
+        RunOutcome::Finished { step: 2 }
+    );
+    // The init is part of the run's config, so a resume of it checks out.
+    drop(b);
+    let text = std::fs::read_to_string(tuned.join(TRAIN_CONFIG_FILE)).unwrap();
+    assert!(text.contains("[init]"), "{text}");
+    assert_eq!(Trainer::resume(&tuned).unwrap().step(), 2);
+}
+
+/// The fine-tuning recipe `configs/train/i2_finetune_3dmatch.toml` names the shipped model's
+/// config and weights, and they fit each other (its 3DMatch data is not here: parsing reads no
+/// fragment).
+#[test]
+fn the_fine_tuning_config_names_the_shipped_model_and_its_weights_load() {
+    let config =
+        TrainConfig::from_file(Path::new("../../configs/train/i2_finetune_3dmatch.toml")).unwrap();
+    let weights = &config.init.as_ref().expect("[init] weights").weights;
+    assert!(weights.is_absolute(), "{}", weights.display());
+    assert!(weights.ends_with("models/se3et-i2-synth/model.safetensors"));
+    assert!(matches!(
+        &config.data.source,
+        PairSource::ThreeDMatch { metadata, .. } if metadata.ends_with("train.pkl")
+    ));
+    se3et_model::se3et::Se3et::load(
+        config.model_config().unwrap(),
+        weights,
+        &burn::tensor::Device::flex(),
+    )
+    .unwrap();
+}

@@ -30,7 +30,7 @@ use se3et::registration::pipeline::matrix_rows;
 use se3et::registration::plausibility::Plausibility;
 use se3et::{PointCloud, PoseChoice, VoxelSize, load_fragment, trial_seed};
 
-use super::register::{MethodArg, MethodArgs, transform_cloud};
+use super::register::{MethodArg, MethodArgs, Prepared, transform_cloud};
 
 /// A trial succeeds when RRE is below this (degrees) ...
 const SUCCESS_RRE_DEG: f64 = 15.0;
@@ -246,6 +246,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         args.fragments.display()
     );
 
+    // One load for every trial: a model that does not load fails here, before any trial.
+    let prepared = args.method.prepare()?;
     let num_trials = 1 + args.rotations;
     let progress = indicatif::ProgressBar::new((available.len() * num_trials) as u64);
     progress.set_style(
@@ -261,7 +263,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 "{} {}-{} #{trial}",
                 pair.scene, pair.ref_id, pair.src_id
             ));
-            records.extend(run_trial(&args, pair, ref_cloud, src_cloud, trial));
+            records.extend(run_trial(
+                &args, &prepared, pair, ref_cloud, src_cloud, trial,
+            ));
             progress.inc(1);
         }
     }
@@ -292,6 +296,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 
 fn run_trial(
     args: &Args,
+    prepared: &Prepared,
     pair: &GroundTruthPair,
     ref_cloud: &PointCloud,
     src_cloud: &PointCloud,
@@ -332,7 +337,7 @@ fn run_trial(
     let poses = (!args.poses.is_empty()).then_some(args.poses.as_slice());
     let outcomes = args
         .method
-        .register_poses(&ref_moved, &src_moved, seed, poses);
+        .register_poses(prepared, &ref_moved, &src_moved, seed, poses);
     let blank = TrialRecord {
         benchmark: label_of(pair, args),
         scene: pair.scene.clone(),

@@ -80,12 +80,42 @@ impl MethodArgs {
         src: &PointCloud,
         seed: u64,
     ) -> anyhow::Result<RegistrationResult> {
-        Ok(self.register_poses(ref_, src, seed, None)?.remove(0))
+        Ok(self
+            .register_poses(&Prepared::Nothing, ref_, src, seed, None)?
+            .remove(0))
+    }
+
+    /// What to load once before registering many pairs: the network of `--method se3et` (with
+    /// `--random-init`, weights drawn from `--seed`, the same for every pair).
+    ///
+    /// # Errors
+    /// A bad config or weights file.
+    pub fn prepare(&self) -> anyhow::Result<Prepared> {
+        match self.method {
+            #[cfg(feature = "network")]
+            MethodArg::Se3et => Ok(Prepared::Network(Box::new(
+                se3et::network::LoadedNetwork::load(&self.network_options(self.seed))?,
+            ))),
+            _ => Ok(Prepared::Nothing),
+        }
+    }
+
+    #[cfg(feature = "network")]
+    fn network_options(&self, seed: u64) -> se3et::network::NetworkOptions {
+        se3et::network::NetworkOptions {
+            config_path: self.config.clone(),
+            weights_path: self.weights.clone(),
+            random_init: self.random_init,
+            seed,
+            profile: self.profile,
+            scale: self.scale,
+        }
     }
 
     /// [`Self::register`], with one result per pose estimator of `poses` (the learned method
     /// only: one forward, then each estimator on its correspondences); `None` gives the
-    /// method's own estimate alone.
+    /// method's own estimate alone. The network is `prepared`'s when it holds one
+    /// ([`Self::prepare`]), else loaded for this call (its `timings_ms` then have `load`).
     ///
     /// This is the one method dispatch of the command line.
     ///
@@ -93,6 +123,7 @@ impl MethodArgs {
     /// When the method fails or is not available, or `poses` is given for FPFH.
     pub fn register_poses(
         &self,
+        prepared: &Prepared,
         ref_: &PointCloud,
         src: &PointCloud,
         seed: u64,
@@ -114,17 +145,18 @@ impl MethodArgs {
                 Ok(vec![se3et::register(ref_, src, &options)?])
             }
             #[cfg(feature = "network")]
-            MethodArg::Se3et => {
-                let options = se3et::network::NetworkOptions {
-                    config_path: self.config.clone(),
-                    weights_path: self.weights.clone(),
-                    random_init: self.random_init,
-                    seed,
-                    profile: self.profile,
-                    scale: self.scale,
-                };
-                se3et::network::register_se3et_poses(ref_, src, &options, poses)
-            }
+            MethodArg::Se3et => match prepared {
+                // The seed its weights were drawn from: the network draws nothing per pair.
+                Prepared::Network(network) => {
+                    network.register_poses(ref_, src, &self.network_options(self.seed), poses)
+                }
+                Prepared::Nothing => se3et::network::register_se3et_poses(
+                    ref_,
+                    src,
+                    &self.network_options(seed),
+                    poses,
+                ),
+            },
             #[cfg(not(feature = "network"))]
             MethodArg::Se3et => anyhow::bail!(
                 "this build of se3et has no network: rebuild with the default `network` feature, \
@@ -132,6 +164,15 @@ impl MethodArgs {
             ),
         }
     }
+}
+
+/// What a command loads once for many registrations ([`MethodArgs::prepare`]).
+pub enum Prepared {
+    /// Nothing to load (FPFH).
+    Nothing,
+    /// The loaded network.
+    #[cfg(feature = "network")]
+    Network(Box<se3et::network::LoadedNetwork>),
 }
 
 /// Arguments of `se3et register`.

@@ -25,6 +25,11 @@ pub struct Args {
     /// Seed (overrides `seed`).
     #[arg(long, conflicts_with = "resume")]
     pub seed: Option<u64>,
+    /// Start from these official-key weights instead of random ones (fine-tuning; overrides
+    /// `[init] weights`). They must fit the config's model, e.g. the shipped
+    /// `models/se3et-i2-synth/model.safetensors` with `model = ".../se3et-i2-synth/model.toml"`.
+    #[arg(long, conflicts_with = "resume")]
+    pub init_weights: Option<PathBuf>,
     /// Also validate on these real pairs (CSV as `se3et eval --pairs` reads).
     #[arg(long, requires = "val_fragments", conflicts_with = "resume")]
     pub val_pairs: Option<PathBuf>,
@@ -42,7 +47,7 @@ mod imp {
 
     use anyhow::Context as _;
     use indicatif::{ProgressBar, ProgressStyle};
-    use se3et_train::config::RealPairsConfig;
+    use se3et_train::config::{InitConfig, RealPairsConfig};
     use se3et_train::log::{StepRecord, ValidationRecord};
     use se3et_train::{RunOutcome, TrainConfig, TrainObserver, Trainer};
 
@@ -145,6 +150,11 @@ mod imp {
                 }
                 if let Some(seed) = args.seed {
                     config.seed = seed;
+                }
+                if let Some(weights) = &args.init_weights {
+                    config.init = Some(InitConfig {
+                        weights: std::path::absolute(weights)?,
+                    });
                 }
                 if let (Some(pairs), Some(fragments)) = (&args.val_pairs, &args.val_fragments) {
                     config.validation.real = Some(RealPairsConfig {
