@@ -80,10 +80,17 @@ def _options(options: Dict[str, Any]) -> str:
         raise ConfigError(f"options must be JSON values (numbers, strings, booleans, dicts): {error}") from None
 
 
-def register(ref: CloudLike, src: CloudLike, method: str = "fpfh", **options: Any) -> RegistrationResult:
+def register(ref: CloudLike, src: CloudLike, method: str = "auto", **options: Any) -> RegistrationResult:
     """Registers ``src`` onto ``ref``; the result's ``ref_from_src`` maps src points into the ref frame.
 
-    ``method="fpfh"`` (default): the classical pipeline; ``options`` are fields of the Rust
+    ``method="auto"`` (default): both methods on the pair (the network loaded for this call;
+    use ``Model`` and ``evaluate(model=...)`` for many pairs), every hypothesis of either and of a
+    joint RANSAC verified on the clouds, the best one returned; ``result.hypotheses`` lists them
+    with their source and score. Its options are the network's below, the fields of the Rust
+    ``AutoConfig`` (``network_poses``, ``min_reliable_score``, ``verify={...}``, ...) and the FPFH
+    options, flat; ``seed`` seeds both.
+
+    ``method="fpfh"``: the classical pipeline; ``options`` are fields of the Rust
     ``FpfhPipelineConfig`` (``voxel_size`` in metres or ``"auto"``, ``seed``, ``icp_refine``, ``ransac={...}``, ...),
     unknown ones raise ``ConfigError``.
 
@@ -122,7 +129,7 @@ def read_pairs(pairs_csv: Union[str, "os.PathLike[str]"]) -> List[Dict[str, Any]
 def evaluate(
     pairs_csv: Union[str, "os.PathLike[str]", List[Dict[str, Any]]],
     fragments: Union[str, "os.PathLike[str]"],
-    method: str = "fpfh",
+    method: Optional[str] = None,
     *,
     limit: Optional[int] = None,
     model: Optional["Model"] = None,
@@ -134,17 +141,20 @@ def evaluate(
     ``rte_m``, ``success`` (RRE < 15° and RTE < 0.3 m), ``reliable``, ``inlier_ratio_gt``,
     ``time_ms``, and ``error``/``error_type`` for a pair that failed (the others still run).
 
-    Fragments are ``<fragments>/<scene>/cloud_bin_<id>.{npy,ply,pcd,pth}``. With ``model``
-    (a loaded ``Model``), the network runs without reloading per pair.
+    Fragments are ``<fragments>/<scene>/cloud_bin_<id>.{npy,ply,pcd,pth}``. ``method`` defaults
+    to ``"fpfh"``, or to ``"se3et"`` with ``model`` (a loaded ``Model``), with which ``"se3et"``
+    and ``"auto"`` run without reloading the network per pair.
     """
     pairs = read_pairs(pairs_csv) if isinstance(pairs_csv, (str, os.PathLike)) else list(pairs_csv)
     if limit is not None:
         pairs = pairs[:limit]
     root = os.fspath(fragments)
-    if model is not None:
-        return [json.loads(model._model.evaluate_pair(root, json.dumps(p))) for p in pairs]
     encoded = _options(options)
-    return [json.loads(_se3et.evaluate_pair(root, json.dumps(p), method, encoded)) for p in pairs]
+    if model is not None:
+        name = method or "se3et"
+        return [json.loads(model._model.evaluate_pair(root, json.dumps(p), name, encoded)) for p in pairs]
+    name = method or "fpfh"
+    return [json.loads(_se3et.evaluate_pair(root, json.dumps(p), name, encoded)) for p in pairs]
 
 
 def rre_rte(estimate: np.ndarray, gt: np.ndarray) -> "tuple[float, float]":
@@ -180,9 +190,11 @@ class Model:
         """Whether the weights are random."""
         return self._model.random_init
 
-    def register(self, ref: CloudLike, src: CloudLike) -> RegistrationResult:
-        """Registers ``src`` onto ``ref`` with this model (as ``register(..., method="se3et")``)."""
-        return self._model.register(_cloud(ref), _cloud(src))
+    def register(self, ref: CloudLike, src: CloudLike, method: str = "se3et", **options: Any) -> RegistrationResult:
+        """Registers ``src`` onto ``ref`` with this model: ``method="se3et"`` (as
+        ``register(..., method="se3et")``) or ``"auto"`` (as ``register(..., method="auto")``
+        with this network; ``options`` are auto's)."""
+        return self._model.register(_cloud(ref), _cloud(src), method, _options(options))
 
     def features(self, cloud: CloudLike) -> Dict[str, np.ndarray]:
         """The backbone features of one cloud, voxelised at the model's input voxel size:

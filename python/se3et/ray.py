@@ -1,7 +1,8 @@
 """Registration of a table of pairs on a Ray cluster (``pip install ./python[ray]``).
 
 Each of ``num_workers`` Ray actors loads the method once (the network's weights when
-``method="se3et"``) and registers the pairs it is handed; a pair gets the seed ``se3et eval``
+``method="se3et"`` or ``"auto"``: the shipped model unless ``config``/``weights`` name another)
+and registers the pairs it is handed; a pair gets the seed ``se3et eval``
 and ``se3et.evaluate`` give it, so the records equal the sequential run's. A pair that fails
 (missing fragment, too few points, ...) comes back as a record with ``error`` and
 ``error_type`` set; the other pairs are unaffected, and a worker that dies is reported per pair
@@ -38,11 +39,12 @@ class PairWorker:
         self.method = method
         self.options = dict(options)
         self.model: Optional[se3et.Model] = None
-        if method == "se3et":
+        if method in ("se3et", "auto"):
+            # The network once per actor (the shipped one unless config/weights name another).
             self.model = se3et.Model(
-                self.options["config"],
-                self.options.get("weights"),
-                random_init=bool(self.options.get("random_init", False)),
+                self.options.pop("config", None),
+                self.options.pop("weights", None),
+                random_init=bool(self.options.pop("random_init", False)),
                 seed=int(self.options.get("seed", 0)),
             )
 
@@ -50,7 +52,7 @@ class PairWorker:
         """The record of one pair, tagged with its index in the table."""
         try:
             if self.model is not None:
-                record = se3et.evaluate([pair], self.fragments, model=self.model)[0]
+                record = se3et.evaluate([pair], self.fragments, self.method, model=self.model, **self.options)[0]
             else:
                 record = se3et.evaluate([pair], self.fragments, self.method, **self.options)[0]
         except Exception as error:  # a pair the bindings reject (bad record, bad options)

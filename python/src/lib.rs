@@ -17,6 +17,7 @@ use numpy::{PyArray2, PyReadonlyArrayDyn, PyUntypedArrayMethods};
 use pyo3::create_exception;
 use pyo3::exceptions::PyException;
 use pyo3::prelude::*;
+use se3et::auto::{AutoConfig, register_auto};
 use se3et::cloud::CloudError;
 use se3et::cloud::voxel::{VoxelMode, voxel_subsample_points};
 use se3et::data::DataError;
@@ -114,10 +115,12 @@ fn classify(error: &anyhow::Error) -> &'static str {
             };
         }
         if let Some(e) = cause.downcast_ref::<DataError>() {
-            return match e {
-                DataError::Io { .. } => "IoError",
-                _ => "FormatError",
-            };
+            match e {
+                DataError::Io { .. } => return "IoError",
+                // A cloud reader's error: classified by its own kind, the next cause.
+                DataError::Cloud(_) => {}
+                _ => return "FormatError",
+            }
         }
         if let Some(e) = cause.downcast_ref::<RenderError>() {
             return match e {
@@ -279,7 +282,7 @@ fn points_from_array(array: &Bound<'_, PyAny>, what: &str) -> PyResult<Vec<[f32;
 fn cloud_from(py: Python<'_>, obj: &Bound<'_, PyAny>, what: &str) -> PyResult<PointCloud> {
     if let Ok(path) = obj.extract::<PathBuf>() {
         return compute(py, move || {
-            se3et::cloud::io::read(&path).map_err(anyhow::Error::from)
+            se3et::read_cloud(&path).map_err(anyhow::Error::from)
         });
     }
     Ok(PointCloud::from_points(points_from_array(obj, what)?))
@@ -310,9 +313,61 @@ fn unknown_keys(json: &serde_json::Value, template: &serde_json::Value) -> Vec<S
     }
 }
 
+/// The option keys of the network (methods "se3et" and "auto").
+const NETWORK_KEYS: [&str; 6] = [
+    "config",
+    "weights",
+    "random_init",
+    "seed",
+    "profile",
+    "scale",
+];
+
+/// The network options of an options object (its other keys are ignored here).
+fn network_options(
+    object: &serde_json::Map<String, serde_json::Value>,
+) -> anyhow::Result<NetworkOptions> {
+    let options = NetworkOptions {
+        config_path: object
+            .get("config")
+            .and_then(|v| v.as_str())
+            .map(PathBuf::from),
+        weights_path: object
+            .get("weights")
+            .and_then(|v| v.as_str())
+            .map(PathBuf::from),
+        random_init: object
+            .get("random_init")
+            .and_then(serde_json::Value::as_bool)
+            .unwrap_or(false),
+        seed: object
+            .get("seed")
+            .and_then(serde_json::Value::as_u64)
+            .unwrap_or(0),
+        profile: object
+            .get("profile")
+            .and_then(serde_json::Value::as_bool)
+            .unwrap_or(false),
+        scale: match object.get("scale") {
+            None => InputScale::Auto,
+            Some(serde_json::Value::Number(f)) => {
+                InputScale::Factor(f.as_f64().unwrap_or(f64::NAN))
+            }
+            Some(other) => other
+                .as_str()
+                .unwrap_or_default()
+                .parse()
+                .map_err(BindingError::config)?,
+        },
+    };
+    check_weights(&options)?;
+    Ok(options)
+}
+
 /// The options of one method, parsed from the JSON object the Python layer builds.
 #[derive(Debug, Clone)]
 enum MethodOptions {
+    Auto(Box<AutoConfig>, NetworkOptions),
     Fpfh(Box<FpfhPipelineConfig>),
     Se3et(NetworkOptions),
 }
@@ -334,55 +389,63 @@ impl MethodOptions {
                 Ok(Self::Fpfh(Box::new(serde_json::from_value(json)?)))
             }
             "se3et" => {
-                let known = ["config", "weights", "random_init", "seed", "profile"];
                 let object = json.as_object().cloned().unwrap_or_default();
                 let unknown: Vec<&String> = object
                     .keys()
-                    .filter(|k| !known.contains(&k.as_str()))
+                    .filter(|k| !NETWORK_KEYS.contains(&k.as_str()))
                     .collect();
                 if !unknown.is_empty() {
                     return Err(BindingError::config(format!(
-                        "unknown se3et option(s) {unknown:?}; known: {known:?}"
+                        "unknown se3et option(s) {unknown:?}; known: {NETWORK_KEYS:?}"
                     )));
                 }
-                let options = NetworkOptions {
-                    config_path: object
-                        .get("config")
-                        .and_then(|v| v.as_str())
-                        .map(PathBuf::from),
-                    weights_path: object
-                        .get("weights")
-                        .and_then(|v| v.as_str())
-                        .map(PathBuf::from),
-                    random_init: object
-                        .get("random_init")
-                        .and_then(serde_json::Value::as_bool)
-                        .unwrap_or(false),
-                    seed: object
-                        .get("seed")
-                        .and_then(serde_json::Value::as_u64)
-                        .unwrap_or(0),
-                    profile: object
-                        .get("profile")
-                        .and_then(serde_json::Value::as_bool)
-                        .unwrap_or(false),
-                    scale: match object.get("scale") {
-                        None => InputScale::Auto,
-                        Some(serde_json::Value::Number(f)) => {
-                            InputScale::Factor(f.as_f64().unwrap_or(f64::NAN))
-                        }
-                        Some(other) => other
-                            .as_str()
-                            .unwrap_or_default()
-                            .parse()
-                            .map_err(BindingError::config)?,
-                    },
-                };
-                check_weights(&options)?;
-                Ok(Self::Se3et(options))
+                Ok(Self::Se3et(network_options(&object)?))
+            }
+            "auto" => {
+                // The network's keys, the auto method's own, and the FPFH pipeline's fields
+                // (flat, as for method="fpfh"); `seed` seeds both methods.
+                let object = json.as_object().cloned().unwrap_or_default();
+                let network = network_options(&object)?;
+                let auto_template = serde_json::to_value(AutoConfig::default())?;
+                let fpfh_template = serde_json::to_value(FpfhPipelineConfig::default())?;
+                let (mut auto, mut fpfh) = (serde_json::Map::new(), serde_json::Map::new());
+                let mut unknown = Vec::new();
+                for (key, value) in object {
+                    if key == "seed" {
+                        fpfh.insert(key, value);
+                        continue;
+                    }
+                    if NETWORK_KEYS.contains(&key.as_str()) {
+                        continue;
+                    }
+                    if key != "fpfh" && auto_template.get(&key).is_some() {
+                        auto.insert(key, value);
+                    } else if fpfh_template.get(&key).is_some() {
+                        fpfh.insert(key, value);
+                    } else {
+                        unknown.push(key);
+                    }
+                }
+                if !unknown.is_empty() {
+                    return Err(BindingError::config(format!(
+                        "unknown auto option(s) {unknown:?}; the options are the network's \
+                         {NETWORK_KEYS:?}, the fields of AutoConfig {:?} and those of \
+                         FpfhPipelineConfig {:?}",
+                        auto_template
+                            .as_object()
+                            .map(|o| o.keys().filter(|k| *k != "fpfh").collect::<Vec<_>>()),
+                        fpfh_template
+                            .as_object()
+                            .map(|o| o.keys().collect::<Vec<_>>())
+                    )));
+                }
+                let mut config: AutoConfig =
+                    serde_json::from_value(serde_json::Value::Object(auto))?;
+                config.fpfh = serde_json::from_value(serde_json::Value::Object(fpfh))?;
+                Ok(Self::Auto(Box::new(config), network))
             }
             other => Err(BindingError::config(format!(
-                "unknown method {other:?}: expected 'fpfh' or 'se3et'"
+                "unknown method {other:?}: expected 'auto', 'fpfh' or 'se3et'"
             ))),
         }
     }
@@ -395,6 +458,11 @@ impl MethodOptions {
                 ..(**c).clone()
             })),
             Self::Se3et(o) => Self::Se3et(NetworkOptions { seed, ..o.clone() }),
+            Self::Auto(c, o) => {
+                let mut config = (**c).clone();
+                config.fpfh.seed = seed;
+                Self::Auto(Box::new(config), o.clone())
+            }
         }
     }
 
@@ -402,6 +470,7 @@ impl MethodOptions {
         match self {
             Self::Fpfh(c) => c.seed,
             Self::Se3et(o) => o.seed,
+            Self::Auto(c, _) => c.fpfh.seed,
         }
     }
 }
@@ -431,6 +500,10 @@ fn register_with(
         )?),
         (MethodOptions::Se3et(o), Some(m)) => m.register(ref_, src, o),
         (MethodOptions::Se3et(o), None) => se3et::network::register_se3et(ref_, src, o),
+        (MethodOptions::Auto(c, o), Some(m)) => Ok(register_auto(m, ref_, src, o, c)?.result),
+        (MethodOptions::Auto(c, o), None) => {
+            Ok(register_auto(&LoadedNetwork::load(o)?, ref_, src, o, c)?.result)
+        }
     }
 }
 
@@ -519,6 +592,16 @@ impl RegistrationResult {
         serde_json::to_string(&self.result).map_err(|e| Se3etError::new_err(e.to_string()))
     }
 
+    /// The candidate poses the `auto` method chose among (empty for the other methods): dicts
+    /// with `source`, `ref_from_src` (4x4 rows), `refined`, `chosen` and `score` (the
+    /// verification: `score`, `overlap`, `normal_fit`, `plausibility`).
+    #[getter]
+    fn hypotheses<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        let text = serde_json::to_string(&self.result.hypotheses)
+            .map_err(|e| Se3etError::new_err(e.to_string()))?;
+        py.import("json")?.call_method1("loads", (text,))
+    }
+
     /// The result as a dict, the JSON of `se3et register --json` (without `ref`/`src`).
     fn to_dict<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
         py.import("json")?.call_method1("loads", (self.to_json()?,))
@@ -592,8 +675,8 @@ fn run_registration(
     })
 }
 
-/// Registers `src` onto `ref`: `method` is "fpfh" or "se3et", `options_json` a JSON object of
-/// the method's options.
+/// Registers `src` onto `ref`: `method` is "auto", "fpfh" or "se3et", `options_json` a JSON
+/// object of the method's options.
 #[pyfunction]
 fn register(
     py: Python<'_>,
@@ -610,7 +693,7 @@ fn register(
 #[pyfunction]
 fn read_cloud<'py>(py: Python<'py>, path: PathBuf) -> PyResult<Bound<'py, PyArray2<f32>>> {
     let cloud = compute(py, move || {
-        se3et::cloud::io::read(&path).map_err(anyhow::Error::from)
+        se3et::read_cloud(&path).map_err(anyhow::Error::from)
     })?;
     Ok(points_to_array(py, &cloud.points))
 }
@@ -812,6 +895,19 @@ struct Model {
 }
 
 impl Model {
+    /// The options of a registration with this model: its own network options, and for
+    /// "auto" the rest parsed from `options_json` (network keys there are ignored: the model
+    /// is this one).
+    fn method_options(&self, method: &str, options_json: &str) -> PyResult<MethodOptions> {
+        match MethodOptions::parse(method, options_json).map_err(to_py_err)? {
+            MethodOptions::Auto(config, _) => Ok(MethodOptions::Auto(config, self.options.clone())),
+            MethodOptions::Se3et(_) => Ok(MethodOptions::Se3et(self.options.clone())),
+            MethodOptions::Fpfh(_) => Err(ConfigError::new_err(
+                "a Model registers with method 'se3et' or 'auto'; use se3et.register(..., method='fpfh') for FPFH alone",
+            )),
+        }
+    }
+
     fn with_model<T>(&self, f: impl FnOnce(&LoadedNetwork) -> T) -> PyResult<T> {
         let guard = self
             .loaded
@@ -854,16 +950,20 @@ impl Model {
         })
     }
 
-    /// Registers `src` onto `ref` with this model.
+    /// Registers `src` onto `ref` with this model: `method` "se3et" (the network alone) or
+    /// "auto" (with the FPFH pipeline; `options_json` its options, as `register`'s).
+    #[pyo3(signature = (ref_, src, method = "se3et", options_json = "{}"))]
     fn register(
         &self,
         py: Python<'_>,
         ref_: &Bound<'_, PyAny>,
         src: &Bound<'_, PyAny>,
+        method: &str,
+        options_json: &str,
     ) -> PyResult<RegistrationResult> {
         let ref_cloud = cloud_from(py, ref_, "ref")?;
         let src_cloud = cloud_from(py, src, "src")?;
-        let options = MethodOptions::Se3et(self.options.clone());
+        let options = self.method_options(method, options_json)?;
         let result = compute(py, || {
             self.with_model(|m| register_with(&ref_cloud, &src_cloud, &options, Some(m)))
                 .map_err(|e| anyhow::anyhow!("{e}"))?
@@ -901,16 +1001,20 @@ impl Model {
         Ok(dict)
     }
 
-    /// Evaluates one pair (a JSON pair dict) with this model, as `evaluate_pair`.
+    /// Evaluates one pair (a JSON pair dict) with this model, as `evaluate_pair`; `method` and
+    /// `options_json` as in [`Model::register`].
+    #[pyo3(signature = (fragments, pair_json, method = "se3et", options_json = "{}"))]
     fn evaluate_pair(
         &self,
         py: Python<'_>,
         fragments: PathBuf,
         pair_json: &str,
+        method: &str,
+        options_json: &str,
     ) -> PyResult<String> {
         let pair: PairSpec = serde_json::from_str(pair_json)
             .map_err(|e| InvalidInputError::new_err(format!("bad pair record: {e}")))?;
-        let options = MethodOptions::Se3et(self.options.clone());
+        let options = self.method_options(method, options_json)?;
         compute(py, || {
             let record = self
                 .with_model(|m| evaluate_one(&fragments, pair, &options, Some(m)))

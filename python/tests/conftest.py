@@ -51,7 +51,7 @@ def demo():
 @pytest.fixture(scope="session")
 def demo_result(demo):
     ref, src, _ = demo
-    return se3et.register(ref, src, seed=0)
+    return se3et.register(ref, src, method="fpfh", seed=0)
 
 
 @pytest.fixture(scope="session")

@@ -56,3 +56,34 @@ def test_the_shipped_model_registers_the_demo_pair_with_no_option(demo):
     assert not any("random" in w for w in result.warnings)
     once = se3et.register(ref, src, method="se3et")
     np.testing.assert_array_equal(once.ref_from_src, result.ref_from_src)
+
+
+def test_auto_is_the_default_and_lists_every_hypothesis_with_its_score(demo):
+    ref, src, gt = demo
+    result = se3et.register(ref, src)
+    assert result.method == "auto"
+    rre, rte = se3et.rre_rte(result.ref_from_src, gt)
+    assert rre < 15.0 and rte < 0.3, (rre, rte)
+    hypotheses = result.hypotheses
+    assert [h["source"] for h in hypotheses] == ["fpfh", "se3et/lgr", "se3et/ransac-1000", "se3et/ransac-5000", "joint"]
+    chosen = [h for h in hypotheses if h["chosen"]]
+    assert len(chosen) == 1
+    np.testing.assert_array_equal(np.array(chosen[0]["ref_from_src"]), result.ref_from_src)
+    plausible = [h for h in hypotheses if not h["score"]["plausibility"]["failures"]] or hypotheses
+    assert chosen[0] in plausible
+    assert chosen[0]["score"]["score"] == max(h["score"]["score"] for h in plausible)
+    assert result.to_dict()["hypotheses"] == hypotheses
+    assert se3et.register(ref, src, method="fpfh").hypotheses == []
+    with pytest.raises(se3et.ConfigError, match="ransac-N"):
+        se3et.register(ref, src, network_poses=["ransac-2"])
+
+
+def test_a_loaded_model_runs_auto_as_register_does(demo):
+    ref, src, _ = demo
+    model = se3et.Model()
+    ours = model.register(ref, src, method="auto", seed=3)
+    once = se3et.register(ref, src, seed=3)
+    assert ours.method == "auto" and len(ours.hypotheses) == 5
+    np.testing.assert_array_equal(ours.ref_from_src, once.ref_from_src)
+    with pytest.raises(se3et.ConfigError, match="'se3et' or 'auto'"):
+        model.register(ref, src, method="fpfh")

@@ -24,7 +24,7 @@ def test_demo_pair_registers_close_to_its_ground_truth(demo, demo_result):
 
 def test_to_dict_matches_the_cli_json(demo_result, tmp_path):
     out = tmp_path / "cli.json"
-    run_cli("register", DEMO / "ref.npy", DEMO / "src.npy", "--seed", "0", "--json", out)
+    run_cli("register", DEMO / "ref.npy", DEMO / "src.npy", "--method", "fpfh", "--seed", "0", "--json", out)
     cli = read_json(out)
     ours = demo_result.to_dict()
     assert set(ours) == set(cli) - {"ref", "src"}
@@ -52,7 +52,7 @@ def test_dtype_layout_path_and_open3d_like_inputs_give_the_same_estimate(demo, d
     wide = np.hstack([ref, np.zeros_like(ref)])  # a non-contiguous (N, 3) view
     variants["view"] = (wide[:, :3], src)
     for name, (r, s) in variants.items():
-        np.testing.assert_array_equal(se3et.register(r, s, seed=0).ref_from_src, expected, err_msg=name)
+        np.testing.assert_array_equal(se3et.register(r, s, method="fpfh", seed=0).ref_from_src, expected, err_msg=name)
 
 
 def test_the_estimate_does_not_depend_on_the_thread_count(demo, demo_result):
@@ -60,7 +60,7 @@ def test_the_estimate_does_not_depend_on_the_thread_count(demo, demo_result):
     try:
         se3et.set_num_threads(1)
         assert se3et.get_num_threads() == 1
-        one = se3et.register(ref, src, seed=0)
+        one = se3et.register(ref, src, method="fpfh", seed=0)
     finally:
         se3et.set_num_threads(0)
     np.testing.assert_array_equal(one.ref_from_src, demo_result.ref_from_src)
@@ -68,9 +68,9 @@ def test_the_estimate_does_not_depend_on_the_thread_count(demo, demo_result):
 
 def test_options_reach_the_pipeline(demo):
     ref, src, _ = demo
-    no_icp = se3et.register(ref, src, seed=0, icp_refine=False)
+    no_icp = se3et.register(ref, src, method="fpfh", seed=0, icp_refine=False)
     assert "icp" not in no_icp.timings_ms
-    coarse = se3et.register(ref, src, seed=0, voxel_size=0.1)
+    coarse = se3et.register(ref, src, method="fpfh", seed=0, voxel_size=0.1)
     assert coarse.num_correspondences < no_icp.num_correspondences
 
 

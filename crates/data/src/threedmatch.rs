@@ -12,6 +12,24 @@ use crate::error::{DataError, Result};
 use crate::pickle::{self, Value};
 use crate::torch;
 
+/// The four test scenes this project may tune, validate and adapt on (unlabeled): the ADAPT
+/// half of the 3DMatch test split.
+pub const ADAPT_SCENES: [&str; 4] = [
+    "7-scenes-redkitchen",
+    "sun3d-home_at-home_at_scan1_2013_jan_1",
+    "sun3d-hotel_umd-maryland_hotel1",
+    "sun3d-mit_lab_hj-lab_hj_tea_nov_2_2012_scan1_erika",
+];
+
+/// The four test scenes kept for measurement only (no threshold, weight or checkpoint is chosen
+/// on them): the EVAL half of the 3DMatch test split.
+pub const EVAL_SCENES: [&str; 4] = [
+    "sun3d-home_md-home_md_scan9_2012_sep_30",
+    "sun3d-hotel_uc-scan3",
+    "sun3d-hotel_umd-maryland_hotel3",
+    "sun3d-mit_76_studyroom-76-1studyroom2",
+];
+
 /// One pair of a 3DMatch metadata pickle (`ref = pcd0`, `src = pcd1`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ThreeDMatchPair {

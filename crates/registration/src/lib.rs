@@ -12,5 +12,6 @@ pub mod pipeline;
 pub mod plausibility;
 pub mod ransac;
 pub mod scale;
+pub mod verify;
 
 pub use error::RegistrationError;

@@ -74,6 +74,10 @@ pub struct RegistrationResult {
     /// serialised, `None` when the method does not expose them.
     #[serde(skip)]
     pub correspondences: Option<CorrespondencePoints>,
+    /// The candidate poses a method chose among, each with its source and verification (the
+    /// `auto` method); empty for a method with one estimate.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub hypotheses: Vec<crate::verify::Hypothesis>,
 }
 
 fn unit_scale() -> f64 {
@@ -374,6 +378,38 @@ pub fn register_fpfh(
     src: &PointCloud,
     config: &FpfhPipelineConfig,
 ) -> Result<RegistrationResult, RegistrationError> {
+    Ok(register_fpfh_with_clouds(ref_, src, config)?.0)
+}
+
+/// What the FPFH pipeline computed on the way to its estimate, for methods that build on it
+/// (the `auto` method verifies and refines other hypotheses on the same clouds).
+#[derive(Debug, Clone, PartialEq)]
+pub struct FpfhClouds {
+    /// The subsampled ref cloud, `(M, 3)`.
+    pub ref_points: Vec<[f32; 3]>,
+    /// Its unit normals, `(M, 3)`, oriented as configured.
+    pub ref_normals: Vec<[f32; 3]>,
+    /// The subsampled src cloud, `(N, 3)`.
+    pub src_points: Vec<[f32; 3]>,
+    /// Its unit normals, `(N, 3)`.
+    pub src_normals: Vec<[f32; 3]>,
+    /// The feature matches, `(C, 2)` as `[src_index, ref_index]`.
+    pub pairs: Vec<[usize; 2]>,
+    /// The voxel size, metres.
+    pub voxel_size_m: f64,
+    /// The point spacing of the input clouds (the larger of the two), metres.
+    pub spacing_m: f64,
+}
+
+/// [`register_fpfh`], also returning its subsampled clouds, normals and matches.
+///
+/// # Errors
+/// As [`register_fpfh`].
+pub fn register_fpfh_with_clouds(
+    ref_: &PointCloud,
+    src: &PointCloud,
+    config: &FpfhPipelineConfig,
+) -> Result<(RegistrationResult, FpfhClouds), RegistrationError> {
     config.validate()?;
     check_points(&ref_.points, "ref cloud")?;
     check_points(&src.points, "src cloud")?;
@@ -532,7 +568,11 @@ pub fn register_fpfh(
     for w in &warnings {
         tracing::warn!("register_fpfh: {w}");
     }
-    Ok(RegistrationResult {
+    let correspondences = CorrespondencePoints {
+        ref_points: matches.pairs.iter().map(|p| ref_points[p[1]]).collect(),
+        src_points: matches.pairs.iter().map(|p| src_points[p[0]]).collect(),
+    };
+    let result = RegistrationResult {
         ref_from_src,
         method: "fpfh".into(),
         num_correspondences: matches.pairs.len(),
@@ -546,11 +586,19 @@ pub fn register_fpfh(
         voxel_size_source,
         scale_factor: 1.0,
         plausibility: Some(plausibility),
-        correspondences: Some(CorrespondencePoints {
-            ref_points: matches.pairs.iter().map(|p| ref_points[p[1]]).collect(),
-            src_points: matches.pairs.iter().map(|p| src_points[p[0]]).collect(),
-        }),
-    })
+        correspondences: Some(correspondences),
+        hypotheses: Vec::new(),
+    };
+    let clouds = FpfhClouds {
+        ref_points,
+        ref_normals,
+        src_points,
+        src_normals,
+        pairs: matches.pairs,
+        voxel_size_m: voxel,
+        spacing_m: spacing,
+    };
+    Ok((result, clouds))
 }
 
 fn apply(t: &Isometry3<f64>, p: &[f32; 3]) -> Point3<f64> {

@@ -109,6 +109,29 @@ pub fn check_plausibility(
     spacing_m: f64,
     config: &PlausibilityConfig,
 ) -> Result<Plausibility, RegistrationError> {
+    plausibility_on_index(
+        &PointIndex::new(ref_points)?,
+        ref_points,
+        src_points,
+        ref_from_src,
+        spacing_m,
+        config,
+    )
+}
+
+/// [`check_plausibility`] with the ref cloud's search index built by the caller (who checks
+/// many estimates of one pair); `index` must index `ref_points`.
+///
+/// # Errors
+/// [`RegistrationError::InvalidConfig`] for a non-positive spacing or setting.
+pub fn plausibility_on_index(
+    index: &PointIndex,
+    ref_points: &[[f32; 3]],
+    src_points: &[[f32; 3]],
+    ref_from_src: &Isometry3<f64>,
+    spacing_m: f64,
+    config: &PlausibilityConfig,
+) -> Result<Plausibility, RegistrationError> {
     let positive = |v: f64| v.is_finite() && v > 0.0;
     for (field, value) in [
         ("spacing_m", spacing_m),
@@ -126,7 +149,6 @@ pub fn check_plausibility(
             });
         }
     }
-    let index = PointIndex::new(ref_points)?;
     let threshold = config.threshold_spacings * spacing_m;
     let loose = config.coverage_cell_thresholds * threshold;
     let sample = strided_sample(src_points, config.sample_points);

@@ -193,6 +193,7 @@ fn registration_result_json_has_the_contract_fields_and_round_trips() {
         scale_factor: 1.0,
         plausibility: None,
         correspondences: None,
+        hypotheses: Vec::new(),
     };
     let json = serde_json::to_value(&result).unwrap();
     let rows = json["ref_from_src"].as_array().unwrap();

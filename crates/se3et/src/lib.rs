@@ -9,6 +9,8 @@ pub use se3et_geometry as geometry;
 #[cfg(feature = "network")]
 pub use se3et_model as model;
 #[cfg(feature = "network")]
+pub mod auto;
+#[cfg(feature = "network")]
 pub mod network;
 pub use se3et_registration as registration;
 pub mod render;
@@ -69,7 +71,8 @@ impl std::str::FromStr for InputScale {
 /// An estimator of the final pose from the network's fine correspondences (reference §5
 /// step 6) of the learned method. Written `lgr` or `ransac-N` (`N` ≥ 3, the official
 /// `--method=ransac --num_corr=N`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(try_from = "String", into = "String")]
 pub enum PoseChoice {
     /// Local-to-global registration (the official default).
     Lgr,
@@ -83,6 +86,20 @@ impl std::fmt::Display for PoseChoice {
             Self::Lgr => write!(f, "lgr"),
             Self::Ransac(n) => write!(f, "ransac-{n}"),
         }
+    }
+}
+
+impl From<PoseChoice> for String {
+    fn from(choice: PoseChoice) -> Self {
+        choice.to_string()
+    }
+}
+
+impl TryFrom<String> for PoseChoice {
+    type Error = String;
+
+    fn try_from(text: String) -> Result<Self, Self::Error> {
+        text.parse()
     }
 }
 
@@ -190,9 +207,19 @@ pub fn trial_seed(
     z ^ (z >> 31)
 }
 
-/// Loads fragment `cloud_bin_<id>` of `scene`: `<root>/<scene>/cloud_bin_<id>.<ext>` for the first
-/// extension present of npy, ply, pcd, pth (`.pth` is the official distribution format, read by
-/// the data crate's safe pickle reader). `Ok(None)` when no file exists.
+/// The file of fragment `cloud_bin_<id>` of `scene`: `<root>/<scene>/cloud_bin_<id>.<ext>` for
+/// the first extension present of npy, ply, pcd, pth; `None` when no file exists.
+pub fn fragment_path(root: &std::path::Path, scene: &str, id: usize) -> Option<std::path::PathBuf> {
+    let dir = root.join(scene);
+    ["npy", "ply", "pcd", "pth"]
+        .iter()
+        .map(|ext| dir.join(format!("cloud_bin_{id}.{ext}")))
+        .find(|path| path.is_file())
+}
+
+/// Loads fragment `cloud_bin_<id>` of `scene` ([`fragment_path`]; `.pth` is the official
+/// distribution format, read by the data crate's safe pickle reader). `Ok(None)` when no file
+/// exists.
 ///
 /// # Errors
 /// When the file exists but cannot be read.
@@ -201,15 +228,29 @@ pub fn load_fragment(
     scene: &str,
     id: usize,
 ) -> Result<Option<PointCloud>, se3et_data::DataError> {
-    let dir = root.join(scene);
-    for ext in ["npy", "ply", "pcd", "pth"] {
-        let path = dir.join(format!("cloud_bin_{id}.{ext}"));
-        if path.is_file() {
-            let points = se3et_data::threedmatch::read_fragment(&path)?;
-            return Ok(Some(PointCloud::from_points(points)));
-        }
+    fragment_path(root, scene, id)
+        .map(|path| read_cloud(&path))
+        .transpose()
+}
+
+/// Reads a point cloud file in any format se3et knows: those of `se3et::cloud::io` by
+/// extension, and the 3DMatch benchmark's `.pth` (a torch-saved array, read by the data crate's
+/// safe pickle reader; points only).
+///
+/// # Errors
+/// When the file is missing, malformed or empty, naming it.
+pub fn read_cloud(path: &std::path::Path) -> Result<PointCloud, se3et_data::DataError> {
+    let is_pth = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .is_some_and(|e| e.eq_ignore_ascii_case("pth"));
+    if is_pth {
+        Ok(PointCloud::from_points(
+            se3et_data::threedmatch::read_fragment(path)?,
+        ))
+    } else {
+        Ok(se3et_cloud::io::read(path)?)
     }
-    Ok(None)
 }
 
 #[cfg(test)]

@@ -10,7 +10,7 @@ use se3et_cloud::PointCloud;
 use se3et_cloud::voxel::{VoxelMode, voxel_subsample_points};
 use se3et_model::burn::tensor::Device;
 use se3et_model::config::{PoseEstimator, PoseSection, Se3etConfig};
-use se3et_model::matching::ransac::ransac_on_top_correspondences;
+use se3et_model::matching::ransac::{ransac_on_top_correspondences, top_correspondences};
 pub use se3et_model::peak_memory_bytes;
 use se3et_model::se3et::{Se3et, Se3etInput, StackedPyramid};
 use se3et_model::test_util::tensor_values;
@@ -282,30 +282,50 @@ impl PoseChoice {
     }
 }
 
-/// One network forward, then one result per estimator of `poses` on its fine correspondences
-/// (in that order): the official sweep of LGR and RANSAC on the top-N correspondences, without
-/// running the network again. Each result's `timings_ms.pose` is its estimator's, and `total`
-/// the forward's plus that.
-///
-/// `reliable` is the FPFH pipeline's rule applied to the estimate: at least 3 correspondences
-/// agree with it, LGR did not fall back to a fit on all correspondences, and it passes the
-/// plausibility checks on the clouds as given ([`check_plausibility`]: inliers, RMSE, overlap
-/// coverage, no degenerate overlap).
+/// One network forward on a pair ([`forward_pair`]): the model's output in its own (rescaled)
+/// units, and what it takes to map it back.
+pub struct NetworkForward {
+    /// The model's output, in the rescaled units.
+    pub output: se3et_model::se3et::Se3etOutput,
+    /// The factor the input was multiplied by ([`input_scale_factor`]).
+    pub factor: f64,
+    /// The forward's wall-clock time without its own pose step, ms.
+    pub forward_ms: f64,
+    /// The input clouds' point spacing (the larger of the two), metres, input units.
+    pub spacing_m: f64,
+}
+
+impl NetworkForward {
+    /// The `num` highest-scoring fine correspondences (best first, [`top_correspondences`]) in
+    /// the input's units.
+    pub fn top_correspondences(&self, num: usize) -> CorrespondencePoints {
+        let matches = &self.output.correspondences;
+        let top = top_correspondences(&matches.scores, num);
+        let unscale = 1.0 / self.factor;
+        let pick = |points: &[[f32; 3]]| {
+            scaled(&top.iter().map(|&i| points[i]).collect::<Vec<_>>(), unscale)
+        };
+        CorrespondencePoints {
+            ref_points: pick(&matches.ref_points),
+            src_points: pick(&matches.src_points),
+        }
+    }
+}
+
+/// The network forward of [`register_with_model_poses`] (reference §3–§5: input at the model's
+/// scale and voxel, pyramid, backbone, transformer, matching, the config's pose estimator).
 ///
 /// # Errors
-/// Clouds too small for the pyramid, no correspondence surviving fine matching, or RANSAC with
-/// fewer than 3 correspondences.
-pub fn register_with_model_poses(
+/// Clouds too small for the pyramid, or no correspondence surviving fine matching.
+pub fn forward_pair(
     model: &Se3et,
     device: &Device,
     ref_: &PointCloud,
     src: &PointCloud,
     options: &NetworkOptions,
-    poses: &[PoseChoice],
-) -> anyhow::Result<Vec<RegistrationResult>> {
-    anyhow::ensure!(!poses.is_empty(), "no pose estimator given");
+) -> anyhow::Result<NetworkForward> {
     let total = Instant::now();
-    let config = model.config().clone();
+    let config = model.config();
     let factor = input_scale_factor(ref_, src, config.backbone.init_voxel_size, options.scale)?;
     let voxel = config.backbone.init_voxel_size as f32;
     let ref_points = network_input(&scaled(&ref_.points, factor), voxel, "ref")?;
@@ -323,10 +343,62 @@ pub fn register_with_model_poses(
     let forward_ms =
         total.elapsed().as_secs_f64() * 1e3 - output.timings_ms.get("pose").copied().unwrap_or(0.0);
     let sample = AutoVoxelConfig::default().sample_points;
-    let spacing = measure_cloud(&ref_.points, sample, "ref cloud")?
+    let spacing_m = measure_cloud(&ref_.points, sample, "ref cloud")?
         .spacing_m
         .max(measure_cloud(&src.points, sample, "src cloud")?.spacing_m);
+    Ok(NetworkForward {
+        output,
+        factor,
+        forward_ms,
+        spacing_m,
+    })
+}
 
+/// One network forward, then one result per estimator of `poses` on its fine correspondences
+/// (in that order): the official sweep of LGR and RANSAC on the top-N correspondences, without
+/// running the network again ([`forward_pair`], then [`results_of_forward`]).
+///
+/// # Errors
+/// As [`forward_pair`] and [`results_of_forward`].
+pub fn register_with_model_poses(
+    model: &Se3et,
+    device: &Device,
+    ref_: &PointCloud,
+    src: &PointCloud,
+    options: &NetworkOptions,
+    poses: &[PoseChoice],
+) -> anyhow::Result<Vec<RegistrationResult>> {
+    anyhow::ensure!(!poses.is_empty(), "no pose estimator given");
+    let forward = forward_pair(model, device, ref_, src, options)?;
+    results_of_forward(model.config(), &forward, ref_, src, options, poses)
+}
+
+/// One result per estimator of `poses` on the correspondences of `forward`. Each result's
+/// `timings_ms.pose` is its estimator's, and `total` the forward's plus that.
+///
+/// `reliable` is the FPFH pipeline's rule applied to the estimate: at least 3 correspondences
+/// agree with it, LGR did not fall back to a fit on all correspondences, and it passes the
+/// plausibility checks on the clouds as given ([`check_plausibility`]: inliers, RMSE, overlap
+/// coverage, no degenerate overlap).
+///
+/// # Errors
+/// No estimator given, or RANSAC with fewer than 3 correspondences.
+pub fn results_of_forward(
+    config: &Se3etConfig,
+    forward: &NetworkForward,
+    ref_: &PointCloud,
+    src: &PointCloud,
+    options: &NetworkOptions,
+    poses: &[PoseChoice],
+) -> anyhow::Result<Vec<RegistrationResult>> {
+    anyhow::ensure!(!poses.is_empty(), "no pose estimator given");
+    let NetworkForward {
+        output,
+        factor,
+        forward_ms,
+        spacing_m: spacing,
+    } = forward;
+    let (factor, forward_ms, spacing) = (*factor, *forward_ms, *spacing);
     let correspondences = &output.correspondences;
     let radius = config.fine_matching.acceptance_radius;
     let num_correspondences = correspondences.scores.len();
@@ -441,6 +513,7 @@ pub fn register_with_model_poses(
                 ref_points: unscale(&correspondences.ref_points),
                 src_points: unscale(&correspondences.src_points),
             }),
+            hypotheses: Vec::new(),
         });
     }
     Ok(results)

@@ -30,6 +30,8 @@ fn register_prints_the_pose_writes_json_and_the_aligned_cloud_and_scores_against
         "register",
         demo("ref.npy").to_str().unwrap(),
         demo("src.npy").to_str().unwrap(),
+        "--method",
+        "fpfh",
         "--gt",
         demo("ref_from_src.txt").to_str().unwrap(),
         "--json",
@@ -185,6 +187,8 @@ fn eval_runs_a_pair_csv_with_rotations_skips_absent_fragments_and_writes_tables(
             fragments.to_str().unwrap(),
             "--rotations",
             "1",
+            "--method",
+            "fpfh",
             "--output",
             out.to_str().unwrap(),
         ])
@@ -246,6 +250,8 @@ fn eval_with_gt_info_reports_the_covariance_recall_of_the_listed_pairs() {
             fragments.to_str().unwrap(),
             "--gt-info",
             gt_logs.to_str().unwrap(),
+            "--method",
+            "fpfh",
             "--output",
             out.to_str().unwrap(),
         ]);
@@ -373,8 +379,8 @@ fn eval_with_poses_reports_each_estimator_from_one_forward_and_refuses_them_for_
     };
     let (ok, stdout, stderr) = eval("se3et", "ransac-500,lgr");
     assert!(ok, "{stderr}");
-    let ransac_at = stdout.find("### pose by `ransac-500`").expect(&stdout);
-    let lgr_at = stdout.find("### pose by `lgr`").expect(&stdout);
+    let ransac_at = stdout.find("### `ransac-500`").expect(&stdout);
+    let lgr_at = stdout.find("### `lgr`").expect(&stdout);
     assert!(ransac_at < lgr_at, "blocks in the order given: {stdout}");
     assert_eq!(stdout.matches("Reliable flag:").count(), 2, "{stdout}");
     let trials: serde_json::Value =
@@ -439,13 +445,16 @@ fn eval_with_poses_reports_each_estimator_from_one_forward_and_refuses_them_for_
     assert!(!dir.path().join("absent-out").exists());
 }
 
-/// `(RRE, RTE, voxel)` of `se3et register` with default flags on `ref`, `src` and `gt`.
+/// `(RRE, RTE, voxel)` of `se3et register --method fpfh` with default flags on `ref`, `src` and
+/// `gt`.
 fn register_default(dir: &Path, ref_: &Path, src: &Path, gt: &Path) -> (f64, f64, f64) {
     let json = dir.join("result.json");
     let (ok, stdout, stderr) = se3et(&[
         "register",
         ref_.to_str().unwrap(),
         src.to_str().unwrap(),
+        "--method",
+        "fpfh",
         "--gt",
         gt.to_str().unwrap(),
         "--json",
@@ -464,10 +473,45 @@ fn register_default(dir: &Path, ref_: &Path, src: &Path, gt: &Path) -> (f64, f64
     )
 }
 
+/// `(RRE, RTE)` of `se3et register` with all flags at their defaults (the auto method).
+fn register_auto(dir: &Path, ref_: &Path, src: &Path, gt: &Path) -> (f64, f64) {
+    let json = dir.join("auto.json");
+    let (ok, _, stderr) = se3et(&[
+        "register",
+        ref_.to_str().unwrap(),
+        src.to_str().unwrap(),
+        "--gt",
+        gt.to_str().unwrap(),
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    assert!(ok, "{stderr}");
+    let value: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(
+        value["method"],
+        if cfg!(feature = "network") {
+            "auto"
+        } else {
+            "fpfh"
+        }
+    );
+    (
+        value["rre_deg"].as_f64().unwrap(),
+        value["rte_m"].as_f64().unwrap(),
+    )
+}
+
 #[test]
 fn register_with_default_flags_handles_the_demo_pair_scaled_by_a_tenth_and_by_ten() {
     let dir = tempfile::tempdir().unwrap();
     let (rre, rte, voxel) = register_default(
+        dir.path(),
+        &demo("ref.npy"),
+        &demo("src.npy"),
+        &demo("ref_from_src.txt"),
+    );
+    let auto = register_auto(
         dir.path(),
         &demo("ref.npy"),
         &demo("src.npy"),
@@ -515,8 +559,88 @@ fn register_with_default_flags_handles_the_demo_pair_scaled_by_a_tenth_and_by_te
         // The voxel follows the scale (within one step of its ladder) ...
         let ratio = voxel_s / (voxel * factor);
         assert!((0.74..=1.34).contains(&ratio), "{voxel_s} vs {voxel}");
-        // ... and the pair registers as well as unscaled (errors in units of the scale).
+        // ... and the pair registers as well as unscaled (errors in units of the scale), by
+        // FPFH and by auto, whose network input is rescaled by a power of two.
         assert!(rre_s < rre + 1.0, "RRE {rre_s} vs {rre}");
         assert!(rte_s / factor < rte + 0.02, "RTE {rte_s} vs {rte}");
+        let (rre_a, rte_a) = register_auto(
+            &sub,
+            &sub.join("ref.npy"),
+            &sub.join("src.npy"),
+            &sub.join("gt.txt"),
+        );
+        assert!(rre_a < auto.0 + 1.0, "auto RRE {rre_a} vs {}", auto.0);
+        assert!(
+            rte_a / factor < auto.1 + 0.02,
+            "auto RTE {rte_a} vs {}",
+            auto.1
+        );
     }
+}
+
+#[test]
+fn an_interrupted_eval_resumes_from_its_journal_and_refuses_to_overwrite_or_mix_settings() {
+    let dir = tempfile::tempdir().unwrap();
+    let (pairs, fragments) = demo_benchmark(dir.path(), &[6]);
+    let eval = |out: &Path, extra: &[&str]| {
+        let mut args = vec![
+            "eval",
+            "--pairs",
+            pairs.to_str().unwrap(),
+            "--fragments",
+            fragments.to_str().unwrap(),
+            "--rotations",
+            "2",
+            "--method",
+            "fpfh",
+            "--output",
+            out.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        se3et(&args)
+    };
+    let records = |out: &Path| -> Vec<serde_json::Value> {
+        let text = std::fs::read_to_string(out.join("pairs.json")).unwrap();
+        let mut value: serde_json::Value = serde_json::from_str(&text).unwrap();
+        let list = value.as_array_mut().unwrap();
+        for r in list.iter_mut() {
+            r.as_object_mut().unwrap().remove("time_ms");
+        }
+        list.clone()
+    };
+    let straight = dir.path().join("straight");
+    let (ok, _, stderr) = eval(&straight, &[]);
+    assert!(ok, "{stderr}");
+
+    // A run killed during its third trial: two finished lines, then a torn one.
+    let out = dir.path().join("out");
+    let (ok, _, stderr) = eval(&out, &[]);
+    assert!(ok, "{stderr}");
+    let journal = out.join("trials.jsonl");
+    let text = std::fs::read_to_string(&journal).unwrap();
+    let lines: Vec<&str> = text.lines().collect();
+    assert_eq!(lines.len(), 3);
+    std::fs::write(
+        &journal,
+        format!(
+            "{}\n{}\n{}",
+            lines[0],
+            lines[1],
+            &lines[2][..lines[2].len() / 2]
+        ),
+    )
+    .unwrap();
+
+    let (ok, _, stderr) = eval(&out, &[]);
+    assert!(!ok && stderr.contains("pass --resume"), "{stderr}");
+    let (ok, _, stderr) = eval(&out, &["--resume", "--seed", "3"]);
+    assert!(!ok && stderr.contains("other settings"), "{stderr}");
+    let (ok, _, stderr) = eval(&out, &["--resume"]);
+    assert!(ok, "{stderr}");
+    assert!(stderr.contains("resuming: 2 records"), "{stderr}");
+    assert_eq!(records(&out), records(&straight));
+    assert_eq!(
+        std::fs::read_to_string(&journal).unwrap().lines().count(),
+        3
+    );
 }

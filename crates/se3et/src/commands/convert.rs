@@ -64,13 +64,38 @@ impl OutputArgs {
 /// Arguments of `se3et convert`.
 #[derive(clap::Args)]
 pub struct Args {
-    /// The input point cloud.
+    /// The input point cloud (any format `info` reads, 3DMatch `.pth` fragments included).
     pub input: PathBuf,
     /// The output file; its extension picks the format unless --out-format is given.
     pub output: PathBuf,
     /// Formats and encoding.
     #[command(flatten)]
     pub output_args: OutputArgs,
+}
+
+/// Whether `path` is a 3DMatch benchmark fragment (`.pth`, a torch-saved array), which the
+/// cloud crate's readers do not know and `se3et::read_cloud` does.
+pub fn is_pth(path: &std::path::Path) -> bool {
+    path.extension()
+        .and_then(|e| e.to_str())
+        .is_some_and(|e| e.eq_ignore_ascii_case("pth"))
+}
+
+/// Reads the input of `convert` and `downsample`: `.pth` fragments (points only) as well as
+/// every format of `se3et_cloud::io` (`in_format` overrides the extension).
+///
+/// # Errors
+/// When the file cannot be read.
+pub fn read_input(
+    path: &std::path::Path,
+    in_format: Option<Format>,
+) -> anyhow::Result<se3et_cloud::PointCloud> {
+    if in_format.is_none() && is_pth(path) {
+        return se3et::read_cloud(path).context("cannot read the input");
+    }
+    Ok(io::read_file(path, in_format)
+        .context("cannot read the input")?
+        .cloud)
 }
 
 /// Attributes of the cloud that `format` cannot store.
@@ -90,20 +115,19 @@ pub fn dropped_attributes(cloud: &se3et_cloud::PointCloud, format: Format) -> Ve
 /// Runs `se3et convert`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let (format, encoding) = args.output_args.target(&args.output)?;
-    let file =
-        io::read_file(&args.input, args.output_args.in_format).context("cannot read the input")?;
-    let dropped = dropped_attributes(&file.cloud, format);
+    let cloud = read_input(&args.input, args.output_args.in_format)?;
+    let dropped = dropped_attributes(&cloud, format);
     if !dropped.is_empty() {
         tracing::warn!(
             "{format} cannot store {}; they are dropped",
             dropped.join(" and ")
         );
     }
-    io::write_as(&args.output, &file.cloud, format, encoding).context("cannot write the output")?;
+    io::write_as(&args.output, &cloud, format, encoding).context("cannot write the output")?;
     writeln!(
         std::io::stdout().lock(),
         "wrote {} points to {} ({format}, {encoding})",
-        file.cloud.len(),
+        cloud.len(),
         args.output.display()
     )?;
     Ok(())

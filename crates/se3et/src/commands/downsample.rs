@@ -48,9 +48,7 @@ pub struct Args {
 /// Runs `se3et downsample`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let (format, encoding) = args.output_args.target(&args.output)?;
-    let cloud = io::read_file(&args.input, args.output_args.in_format)
-        .context("cannot read the input")?
-        .cloud;
+    let cloud = super::convert::read_input(&args.input, args.output_args.in_format)?;
     let kept =
         voxel_subsample(&cloud, args.voxel_size, args.mode.into()).context("cannot subsample")?;
     let dropped = dropped_attributes(&kept, format);

@@ -7,30 +7,29 @@
 //! a seeded random rotation (`--rotations N`). Writes `results.md`, `pairs.csv`, `pairs.json` and
 //! `report.html` (a picture per pair in `images/`, success against overlap).
 
-use std::collections::BTreeMap;
-use std::fmt::Write as _;
-use std::io::Write as _;
-use std::path::PathBuf;
+use std::io::{BufRead as _, Write as _};
+use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use nalgebra::{Isometry3, Rotation3, UnitQuaternion};
 use rand::SeedableRng;
 use rand::rngs::StdRng;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
+use se3et::data::threedmatch::{ADAPT_SCENES, EVAL_SCENES};
 use se3et::geometry::so3;
 use se3et::registration::benchmark::{
     GroundTruthPair, attach_gt_info, read_benchmark_dir, read_pairs_csv,
 };
 use se3et::registration::metrics::{
-    INLIER_RADIUS_3DMATCH_M, ThreeDMatchPairEvaluation, covariance_error, inlier_ratio, rre_deg,
-    rte_m, summarize_3dmatch,
+    INLIER_RADIUS_3DMATCH_M, covariance_error, inlier_ratio, rre_deg, rte_m,
 };
 use se3et::registration::pipeline::matrix_rows;
-use se3et::registration::plausibility::Plausibility;
-use se3et::{PointCloud, PoseChoice, VoxelSize, load_fragment, trial_seed};
+use se3et::{PointCloud, PoseChoice, fragment_path, load_fragment, trial_seed};
 
+use super::eval_table::{csv_text, markdown_table};
 use super::register::{MethodArg, MethodArgs, Prepared, transform_cloud};
+use super::trial::{HypothesisTrial, TrialRecord};
 
 /// A trial succeeds when RRE is below this (degrees) ...
 const SUCCESS_RRE_DEG: f64 = 15.0;
@@ -38,7 +37,7 @@ const SUCCESS_RRE_DEG: f64 = 15.0;
 const SUCCESS_RTE_M: f64 = 0.3;
 
 /// How random rotations are drawn.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum RotationSampler {
     /// Uniform (Haar) on SO(3).
@@ -83,6 +82,10 @@ pub struct Args {
     /// Only these scenes (repeatable).
     #[arg(long)]
     pub scene: Vec<String>,
+    /// Only the scenes of one half of the 3DMatch test split: `adapt` (free for tuning and
+    /// unlabeled training) or `eval` (for measurement only); with --scene, both filters apply.
+    #[arg(long, value_enum)]
+    pub half: Option<Half>,
     /// At most this many pairs (after the scene filter).
     #[arg(long)]
     pub limit: Option<usize>,
@@ -91,66 +94,41 @@ pub struct Args {
     /// e.g. `lgr,ransac-5000,ransac-1000`); default: the model config's estimator alone.
     #[arg(long, value_delimiter = ',')]
     pub poses: Vec<PoseChoice>,
-    /// Output directory for results.md, pairs.csv, pairs.json and report.html (+ images/).
+    /// Output directory for results.md, pairs.csv, pairs.json and report.html (+ images/), and
+    /// the journal `trials.jsonl` that an interrupted run resumes from.
     #[arg(long, default_value = "eval-output")]
     pub output: PathBuf,
+    /// Continue the run in --output from its journal (`trials.jsonl`): trials already there
+    /// are kept, the others run; the settings must be those of the interrupted run. Without
+    /// it, a journal in --output is an error, so that no run is overwritten by accident.
+    #[arg(long)]
+    pub resume: bool,
+    /// At most this many pictures in report.html (failures first).
+    #[arg(long, default_value_t = 48)]
+    pub pictures: usize,
     /// Method flags.
     #[command(flatten)]
     pub method: MethodArgs,
 }
 
-/// One evaluated trial (a row of pairs.csv / an entry of pairs.json).
-#[derive(Debug, Clone, Serialize)]
-pub struct TrialRecord {
-    /// Benchmark label.
-    pub benchmark: String,
-    /// Scene name.
-    pub scene: String,
-    /// Reference fragment id.
-    pub ref_id: usize,
-    /// Source fragment id.
-    pub src_id: usize,
-    /// Trial number (0 = as given or `--rotated`; 1.. = extra src rotations).
-    pub trial: usize,
-    /// The learned method's pose estimator (`lgr`, `ransac-N`) with `--poses`, else null.
-    pub pose: Option<String>,
-    /// Seed of the trial's rotations and of the method.
-    pub seed: u64,
-    /// Rotation applied to the ref cloud (row-major).
-    pub ref_rotation: [[f64; 3]; 3],
-    /// Rotation applied to the src cloud (row-major).
-    pub src_rotation: [[f64; 3]; 3],
-    /// Ground truth of the (rotated) pair.
-    pub gt_ref_from_src: [[f64; 4]; 4],
-    /// The estimate (identity when the method failed; see `error`).
-    pub est_ref_from_src: [[f64; 4]; 4],
-    /// Relative rotation error, degrees (null when the method failed).
-    pub rre_deg: f64,
-    /// Relative translation error, metres.
-    pub rte_m: f64,
-    /// Share of the method's correspondences within 0.1 m under the ground truth.
-    pub inlier_ratio: f64,
-    /// gt.info covariance error (null without gt.info).
-    pub covariance_error: Option<f64>,
-    /// The pair's gt.info information matrix (null without gt.info), for peers scoring their own
-    /// estimates of the same trial (in the unrotated frame, as `covariance_error` uses it).
-    pub information: Option<[[f64; 6]; 6]>,
-    /// RRE < 15 deg and RTE < 0.3 m.
-    pub success: bool,
-    /// The method's reliability flag.
-    pub reliable: bool,
-    /// Number of putative correspondences.
-    pub num_correspondences: usize,
-    /// Wall-clock time of the method, ms.
-    pub time_ms: f64,
-    /// The method's error, when it failed.
-    pub error: Option<String>,
-    /// The voxel size the method worked at, metres (null when it failed).
-    pub voxel_size_m: Option<f64>,
-    /// The method's warnings (why a result is unreliable).
-    pub warnings: Vec<String>,
-    /// The plausibility checks behind `reliable` (FPFH).
-    pub plausibility: Option<Plausibility>,
+/// A half of the 3DMatch test split ([`ADAPT_SCENES`], [`EVAL_SCENES`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Half {
+    /// Free for tuning, validation and unlabeled training.
+    Adapt,
+    /// For measurement only.
+    Eval,
+}
+
+impl Half {
+    /// The half's scenes.
+    pub fn scenes(self) -> &'static [&'static str; 4] {
+        match self {
+            Self::Adapt => &ADAPT_SCENES,
+            Self::Eval => &EVAL_SCENES,
+        }
+    }
 }
 
 fn sample_rotation(sampler: RotationSampler, seed: u64) -> Rotation3<f64> {
@@ -178,6 +156,122 @@ fn label_of(pair: &GroundTruthPair, args: &Args) -> String {
         .unwrap_or_else(|| "pairs".into())
 }
 
+/// The settings a journal belongs to: everything that changes a trial's outcome.
+#[derive(Debug, Serialize, Deserialize, PartialEq)]
+struct JournalSettings {
+    method: String,
+    rotated: bool,
+    rotations: usize,
+    rotation_sampler: RotationSampler,
+    poses: Vec<PoseChoice>,
+    name: Option<String>,
+    gt_info: bool,
+}
+
+impl JournalSettings {
+    fn of(args: &Args) -> Self {
+        Self {
+            method: format!("{:?}", args.method),
+            rotated: args.rotated,
+            rotations: args.rotations,
+            rotation_sampler: args.rotation_sampler,
+            poses: args.poses.clone(),
+            name: args.name.clone(),
+            gt_info: args.gt_info.is_some(),
+        }
+    }
+}
+
+/// The journal of a run: `settings.json` and one JSON line per finished trial in
+/// `trials.jsonl`, appended (and flushed) as trials finish, so that a killed run loses at most
+/// the trial it was on.
+struct Journal {
+    file: std::fs::File,
+    path: PathBuf,
+}
+
+impl Journal {
+    /// Opens the journal of `dir`: a fresh one, or with `resume` the records of the interrupted
+    /// run, after checking that it ran with `settings`.
+    fn open(
+        dir: &Path,
+        settings: &JournalSettings,
+        resume: bool,
+    ) -> anyhow::Result<(Self, Vec<TrialRecord>)> {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+        let path = dir.join("trials.jsonl");
+        let settings_path = dir.join("settings.json");
+        let mut records = Vec::new();
+        if resume {
+            let text = std::fs::read_to_string(&settings_path).with_context(|| {
+                format!(
+                    "--resume: cannot read {} (no run to resume there)",
+                    settings_path.display()
+                )
+            })?;
+            let old: JournalSettings = serde_json::from_str(&text)
+                .with_context(|| format!("--resume: {} is malformed", settings_path.display()))?;
+            anyhow::ensure!(
+                &old == settings,
+                "--resume: {} was written with other settings ({old:?}) than these ({settings:?})",
+                settings_path.display()
+            );
+            if path.is_file() {
+                let file = std::fs::File::open(&path)
+                    .with_context(|| format!("cannot read {}", path.display()))?;
+                for (n, line) in std::io::BufReader::new(file).lines().enumerate() {
+                    let line = line.with_context(|| format!("cannot read {}", path.display()))?;
+                    match serde_json::from_str::<TrialRecord>(&line) {
+                        Ok(record) => records.push(record),
+                        // A run killed mid-write leaves a torn last line: that trial runs again.
+                        Err(e) => tracing::warn!(
+                            "{} line {}: {e}; the trial runs again",
+                            path.display(),
+                            n + 1
+                        ),
+                    }
+                }
+            }
+        } else {
+            anyhow::ensure!(
+                !path.exists(),
+                "{} holds the journal of an earlier run: pass --resume to continue it, or choose \
+                 another --output",
+                path.display()
+            );
+        }
+        std::fs::write(
+            &settings_path,
+            serde_json::to_string_pretty(settings)? + "\n",
+        )
+        .with_context(|| format!("cannot write {}", settings_path.display()))?;
+        // The journal is rewritten from the records kept, dropping a torn line.
+        let mut text = String::new();
+        for r in &records {
+            text += &serde_json::to_string(r)?;
+            text.push('\n');
+        }
+        std::fs::write(&path, text).with_context(|| format!("cannot write {}", path.display()))?;
+        let file = std::fs::OpenOptions::new()
+            .append(true)
+            .open(&path)
+            .with_context(|| format!("cannot open {}", path.display()))?;
+        Ok((Self { file, path }, records))
+    }
+
+    fn append(&mut self, records: &[TrialRecord]) -> anyhow::Result<()> {
+        let mut text = String::new();
+        for r in records {
+            text += &serde_json::to_string(r)?;
+            text.push('\n');
+        }
+        self.file
+            .write_all(text.as_bytes())
+            .and_then(|()| self.file.flush())
+            .with_context(|| format!("cannot write {}", self.path.display()))
+    }
+}
+
 /// Runs `se3et eval`.
 ///
 /// # Errors
@@ -194,6 +288,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if !args.scene.is_empty() {
         pairs.retain(|p| args.scene.contains(&p.scene));
     }
+    if let Some(half) = args.half {
+        pairs.retain(|p| half.scenes().contains(&p.scene.as_str()));
+    }
     if let Some(limit) = args.limit {
         pairs.truncate(limit);
     }
@@ -209,8 +306,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         )?;
     }
     anyhow::ensure!(
-        args.poses.is_empty() || args.method.method == MethodArg::Se3et,
-        "--poses chooses among the learned method's estimators: it needs --method se3et"
+        args.poses.is_empty() || args.method.method != MethodArg::Fpfh,
+        "--poses chooses among the learned method's estimators: it needs --method se3et or auto"
     );
     for (i, pose) in args.poses.iter().enumerate() {
         anyhow::ensure!(
@@ -219,35 +316,34 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         );
     }
 
-    let mut available = Vec::new();
-    let mut num_skipped = 0usize;
-    for pair in &pairs {
-        let ref_cloud = load_fragment(&args.fragments, &pair.scene, pair.ref_id)
-            .context("cannot read a fragment")?;
-        let src_cloud = load_fragment(&args.fragments, &pair.scene, pair.src_id)
-            .context("cannot read a fragment")?;
-        match (ref_cloud, src_cloud) {
-            (Some(r), Some(s)) => available.push((pair, r, s)),
-            _ => num_skipped += 1,
-        }
-    }
-    let mut err = std::io::stderr().lock();
+    // Fragments are read pair by pair, so memory stays flat over the whole benchmark.
+    let (available, missing): (Vec<&GroundTruthPair>, Vec<&GroundTruthPair>) =
+        pairs.iter().partition(|p| {
+            fragment_path(&args.fragments, &p.scene, p.ref_id).is_some()
+                && fragment_path(&args.fragments, &p.scene, p.src_id).is_some()
+        });
+    let num_skipped = missing.len();
     writeln!(
-        err,
+        std::io::stderr(),
         "{} pairs listed, {} with both fragments under {}, {num_skipped} skipped (fragments absent)",
         pairs.len(),
         available.len(),
         args.fragments.display()
     )?;
-    drop(err);
     anyhow::ensure!(
         !available.is_empty(),
         "no pair has both fragments under {}",
         args.fragments.display()
     );
 
-    // One load for every trial: a model that does not load fails here, before any trial.
+    // One load for every trial: a model that does not load fails here, before anything is
+    // written.
     let prepared = args.method.prepare()?;
+    let (mut journal, mut records) =
+        Journal::open(&args.output, &JournalSettings::of(&args), args.resume)?;
+    let done: std::collections::BTreeSet<_> = records.iter().map(TrialRecord::key).collect();
+    let poses = (!args.poses.is_empty()).then_some(args.poses.as_slice());
+    let labels = args.method.labels(poses);
     let num_trials = 1 + args.rotations;
     let progress = indicatif::ProgressBar::new((available.len() * num_trials) as u64);
     progress.set_style(
@@ -256,24 +352,95 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         )
         .context("progress template")?,
     );
-    let mut records = Vec::new();
-    for (pair, ref_cloud, src_cloud) in &available {
-        for trial in 0..num_trials {
+    if !records.is_empty() {
+        writeln!(
+            std::io::stderr(),
+            "resuming: {} records of finished trials in {}",
+            records.len(),
+            journal.path.display()
+        )?;
+    }
+    for pair in &available {
+        let todo: Vec<usize> = (0..num_trials)
+            .filter(|&trial| {
+                labels.iter().any(|label| {
+                    !done.contains(&(
+                        label_of(pair, &args),
+                        pair.scene.clone(),
+                        pair.ref_id,
+                        pair.src_id,
+                        trial,
+                        label.clone(),
+                    ))
+                })
+            })
+            .collect();
+        progress.inc((num_trials - todo.len()) as u64);
+        if todo.is_empty() {
+            continue;
+        }
+        let (ref_cloud, src_cloud) = load_pair(&args.fragments, pair)?;
+        for trial in todo {
             progress.set_message(format!(
                 "{} {}-{} #{trial}",
                 pair.scene, pair.ref_id, pair.src_id
             ));
-            records.extend(run_trial(
-                &args, &prepared, pair, ref_cloud, src_cloud, trial,
-            ));
+            // A trial's records replace any partial set the journal had for it.
+            if !done.is_empty() {
+                records.retain(|r| {
+                    !(r.scene == pair.scene
+                        && r.ref_id == pair.ref_id
+                        && r.src_id == pair.src_id
+                        && r.trial == trial)
+                });
+            }
+            let new = run_trial(
+                &args, &prepared, &labels, pair, &ref_cloud, &src_cloud, trial,
+            );
+            for r in &new {
+                if let Some(e) = &r.error {
+                    // Printed above the bar, also when stderr is not a terminal.
+                    progress.suspend(|| {
+                        eprintln!(
+                            "{} {}-{} #{trial} {}: {e}",
+                            pair.scene,
+                            pair.ref_id,
+                            pair.src_id,
+                            r.pose.as_deref().unwrap_or("")
+                        );
+                    });
+                }
+            }
+            journal.append(&new)?;
+            records.extend(new);
             progress.inc(1);
         }
     }
     progress.finish_and_clear();
+    // The order of the pair list, whatever order the trials ran or resumed in.
+    let position: std::collections::BTreeMap<_, usize> = available
+        .iter()
+        .enumerate()
+        .map(|(i, p)| ((p.scene.clone(), p.ref_id, p.src_id), i))
+        .collect();
+    records.retain(|r| position.contains_key(&(r.scene.clone(), r.ref_id, r.src_id)));
+    records.sort_by_key(|r| {
+        let label = labels
+            .iter()
+            .position(|l| *l == r.pose)
+            .unwrap_or(usize::MAX);
+        (
+            label,
+            position[&(r.scene.clone(), r.ref_id, r.src_id)],
+            r.trial,
+        )
+    });
 
-    std::fs::create_dir_all(&args.output)
-        .with_context(|| format!("cannot create {}", args.output.display()))?;
-    let table = markdown_table(&records, &args, num_skipped);
+    let table = markdown_table(
+        &records,
+        &table_header(&args, num_skipped),
+        args.rotations > 0,
+    );
     let write = |name: &str, text: String| -> anyhow::Result<()> {
         let path = args.output.join(name);
         std::fs::write(&path, text).with_context(|| format!("cannot write {}", path.display()))
@@ -281,22 +448,70 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     write("results.md", table.clone())?;
     write("pairs.csv", csv_text(&records))?;
     write("pairs.json", serde_json::to_string_pretty(&records)? + "\n")?;
-    // The pictures show the first pose estimator's results.
-    let first_pose: Vec<TrialRecord> = records
-        .iter()
-        .filter(|r| r.pose == records[0].pose)
-        .cloned()
-        .collect();
-    super::report::write(&args.output, &first_pose, &available, &table)?;
+    super::report::write(
+        &args.output,
+        &records,
+        &|scene: &str, ref_id, src_id| {
+            let pair = available
+                .iter()
+                .find(|p| p.scene == scene && p.ref_id == ref_id && p.src_id == src_id)
+                .context("a record of a pair not in the list")?;
+            load_pair(&args.fragments, pair)
+        },
+        &table,
+        args.pictures,
+    )?;
     let mut out = std::io::stdout().lock();
     write!(out, "{table}")?;
     writeln!(out, "per-trial results in {}", args.output.display())?;
     Ok(())
 }
 
+/// The first line of the results: method, voxel, seed and protocol.
+fn table_header(args: &Args, num_skipped: usize) -> String {
+    let protocol = match (args.rotated, args.rotations) {
+        (false, 0) => "as given".to_string(),
+        (rotated, n) => format!(
+            "{}{}, {:?} sampler",
+            if rotated {
+                "ref and src rotated"
+            } else {
+                "trial 0 as given"
+            },
+            if n > 0 {
+                format!(", {n} extra src rotations per pair")
+            } else {
+                String::new()
+            },
+            args.rotation_sampler
+        ),
+    };
+    format!(
+        "method `{:?}`, voxel {}, seed {}, protocol: {protocol}; {num_skipped} pairs skipped (fragments absent)",
+        args.method.method, args.method.voxel_size, args.method.seed
+    )
+}
+
+/// The two fragments of `pair` under `root`.
+fn load_pair(root: &Path, pair: &GroundTruthPair) -> anyhow::Result<(PointCloud, PointCloud)> {
+    let load = |id| -> anyhow::Result<PointCloud> {
+        load_fragment(root, &pair.scene, id)
+            .context("cannot read a fragment")?
+            .with_context(|| {
+                format!(
+                    "fragment {} {id} is absent under {}",
+                    pair.scene,
+                    root.display()
+                )
+            })
+    };
+    Ok((load(pair.ref_id)?, load(pair.src_id)?))
+}
+
 fn run_trial(
     args: &Args,
     prepared: &Prepared,
+    labels: &[Option<String>],
     pair: &GroundTruthPair,
     ref_cloud: &PointCloud,
     src_cloud: &PointCloud,
@@ -337,7 +552,7 @@ fn run_trial(
     let poses = (!args.poses.is_empty()).then_some(args.poses.as_slice());
     let outcomes = args
         .method
-        .register_poses(prepared, &ref_moved, &src_moved, seed, poses);
+        .register_labelled(prepared, &ref_moved, &src_moved, seed, poses);
     let blank = TrialRecord {
         benchmark: label_of(pair, args),
         scene: pair.scene.clone(),
@@ -365,18 +580,18 @@ fn run_trial(
         voxel_size_m: None,
         warnings: Vec::new(),
         plausibility: None,
+        hypotheses: Vec::new(),
+        overlap: pair.overlap,
     };
-    let labels: Vec<Option<String>> = match poses {
-        Some(poses) => poses.iter().map(|p| Some(p.to_string())).collect(),
-        None => vec![None],
+    let labelled = match outcomes {
+        Ok(labelled) => labelled,
+        Err(e) => {
+            let e = format!("{e:#}");
+            labels.iter().map(|l| (l.clone(), Err(e.clone()))).collect()
+        }
     };
-    let results = match outcomes {
-        Ok(results) => results.into_iter().map(Ok).collect(),
-        Err(e) => vec![Err(format!("{e:#}")); labels.len()],
-    };
-    labels
+    labelled
         .into_iter()
-        .zip(results)
         .map(|(pose, outcome)| {
             let mut record = TrialRecord {
                 pose,
@@ -418,239 +633,20 @@ fn fill_record(
     record.voxel_size_m = Some(result.voxel_size_m);
     record.warnings = result.warnings;
     record.plausibility = result.plausibility;
-}
-
-fn mean(values: impl Iterator<Item = f64>) -> f64 {
-    let (sum, n) = values.fold((0.0, 0usize), |(s, n), v| (s + v, n + 1));
-    if n == 0 { f64::NAN } else { sum / n as f64 }
-}
-
-fn fmt(value: f64, digits: usize) -> String {
-    if value.is_nan() {
-        "–".into()
-    } else {
-        format!("{value:.digits$}")
-    }
-}
-
-/// One table row over `records` (already one benchmark, one or all scenes).
-fn table_row(label: &str, records: &[&TrialRecord], scene_averaged: bool) -> String {
-    let by_scene: BTreeMap<&str, Vec<&TrialRecord>> =
-        records.iter().fold(BTreeMap::new(), |mut m, r| {
-            m.entry(r.scene.as_str()).or_insert_with(Vec::new).push(*r);
-            m
-        });
-    let successes = records.iter().filter(|r| r.success).count();
-    // Success rate, RRE and RTE of successes: per scene, then over scenes (the reference's rule).
-    let per_scene = |f: &dyn Fn(&[&TrialRecord]) -> f64| -> f64 {
-        if scene_averaged {
-            mean(by_scene.values().map(|v| f(v)).filter(|v| !v.is_nan()))
-        } else {
-            f(records)
-        }
-    };
-    let success_rate = per_scene(&|v| mean(v.iter().map(|r| f64::from(u8::from(r.success)))));
-    let rre = per_scene(&|v| mean(v.iter().filter(|r| r.success).map(|r| r.rre_deg)));
-    let rte = per_scene(&|v| mean(v.iter().filter(|r| r.success).map(|r| r.rte_m)));
-    let time = mean(records.iter().map(|r| r.time_ms).filter(|t| !t.is_nan()));
-    // IR, FMR and the gt.info RR through the reference aggregation (scene-averaged).
-    let evaluations: Vec<ThreeDMatchPairEvaluation> = records
+    record.hypotheses = result
+        .hypotheses
         .iter()
-        .map(|r| ThreeDMatchPairEvaluation {
-            scene: r.scene.clone(),
-            ref_id: r.ref_id,
-            src_id: r.src_id,
-            inlier_ratio: r.inlier_ratio,
-            covariance_error: r.covariance_error.unwrap_or(f64::NAN),
-            rre_deg: r.rre_deg,
-            rte_m: r.rte_m,
+        .map(|h| HypothesisTrial {
+            source: h.source.clone(),
+            score: h.score.score,
+            overlap: h.score.overlap,
+            normal_fit: h.score.normal_fit,
+            coverage: h.score.plausibility.coverage,
+            plausible: h.score.plausibility.passed(),
+            chosen: h.chosen,
+            rre_deg: rre_deg(&h.ref_from_src, gt),
+            rte_m: rte_m(&h.ref_from_src, gt),
+            ref_from_src: matrix_rows(&h.ref_from_src),
         })
         .collect();
-    let summary = summarize_3dmatch(&evaluations);
-    let rr_cov =
-        if records.iter().all(|r| r.covariance_error.is_some()) && summary.num_recall_pairs > 0 {
-            fmt(100.0 * summary.registration_recall, 1)
-        } else {
-            "–".into()
-        };
-    let failures = records.iter().filter(|r| r.error.is_some()).count();
-    format!(
-        "| {label} | {} | {successes}/{} | {} | {rr_cov} | {} | {} | {} | {} | {} | {failures} |\n",
-        by_scene.len(),
-        records.len(),
-        fmt(100.0 * success_rate, 1),
-        fmt(rre, 2),
-        fmt(rte, 3),
-        fmt(100.0 * summary.inlier_ratio, 1),
-        fmt(100.0 * summary.feature_matching_recall, 1),
-        fmt(time, 0),
-    )
-}
-
-/// The results table: per benchmark, one row per scene and a scene-averaged row.
-fn markdown_table(records: &[TrialRecord], args: &Args, num_skipped: usize) -> String {
-    let mut s = String::new();
-    let protocol = match (args.rotated, args.rotations) {
-        (false, 0) => "as given".to_string(),
-        (rotated, n) => format!(
-            "{}{}, {:?} sampler",
-            if rotated {
-                "ref and src rotated"
-            } else {
-                "trial 0 as given"
-            },
-            if n > 0 {
-                format!(", {n} extra src rotations per pair")
-            } else {
-                String::new()
-            },
-            args.rotation_sampler
-        ),
-    };
-    let voxel = match args.method.voxel_size {
-        VoxelSize::Auto => "auto".to_string(),
-        VoxelSize::Fixed(m) => format!("{m} m"),
-    };
-    let _ = writeln!(
-        s,
-        "method `{:?}`, voxel {voxel}, seed {}, protocol: {protocol}; {num_skipped} pairs skipped (fragments absent)\n",
-        args.method.method, args.method.seed
-    );
-    // One block per pose estimator, in the order of --poses.
-    let mut poses: Vec<(Option<&str>, Vec<&TrialRecord>)> = Vec::new();
-    for r in records {
-        let pose = r.pose.as_deref();
-        match poses.iter_mut().find(|(p, _)| *p == pose) {
-            Some((_, recs)) => recs.push(r),
-            None => poses.push((pose, vec![r])),
-        }
-    }
-    for (pose, recs) in &poses {
-        if let Some(pose) = pose {
-            let _ = writeln!(s, "### pose by `{pose}`\n");
-        }
-        pose_block(&mut s, recs, args.rotations > 0);
-    }
-    s.push_str(
-        "\nRRE/RTE are over successful trials; RR (gt.info) uses the 3DMatch covariance criterion on non-consecutive pairs \
-         (with rotations the gt.info covariance stays in the unrotated frame, as in the reference); IR at 0.1 m, FMR at IR ≥ 5 %.\n",
-    );
-    s
-}
-
-/// The table of one pose estimator's `records`: per benchmark, one row per scene and a
-/// scene-averaged row, with `protocols` the original (trial 0) and rotated (trials 1..) rows
-/// apart; then how well its `reliable` flag sorts correct from wrong results.
-fn pose_block(s: &mut String, records: &[&TrialRecord], protocols: bool) {
-    s.push_str(
-        "| benchmark / scene | scenes | successes | success % (RRE<15°, RTE<0.3 m) | RR % (gt.info) | RRE ° | RTE m | IR % | FMR % | time ms | errors |\n",
-    );
-    s.push_str("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n");
-    let mut benchmarks: BTreeMap<&str, Vec<&TrialRecord>> = BTreeMap::new();
-    for r in records {
-        benchmarks.entry(r.benchmark.as_str()).or_default().push(r);
-    }
-    for (benchmark, recs) in &benchmarks {
-        let mut scenes: BTreeMap<&str, Vec<&TrialRecord>> = BTreeMap::new();
-        for r in recs {
-            scenes.entry(r.scene.as_str()).or_default().push(r);
-        }
-        for (scene, srecs) in &scenes {
-            s.push_str(&table_row(&format!("{benchmark} / {scene}"), srecs, false));
-        }
-        s.push_str(&table_row(
-            &format!("**{benchmark}** (scene mean)"),
-            recs,
-            true,
-        ));
-        if protocols {
-            let (original, rotated): (Vec<&TrialRecord>, Vec<&TrialRecord>) =
-                recs.iter().partition(|r| r.trial == 0);
-            s.push_str(&table_row(
-                &format!("{benchmark}, original (trial 0)"),
-                &original,
-                true,
-            ));
-            s.push_str(&table_row(
-                &format!("{benchmark}, rotated (trials 1..)"),
-                &rotated,
-                true,
-            ));
-        }
-    }
-    if benchmarks.len() > 1 {
-        s.push_str(&table_row("**all** (scene mean)", records, true));
-    }
-    let flagged = records.iter().filter(|r| r.reliable).count();
-    let correct = records.iter().filter(|r| r.success).count();
-    let both = records.iter().filter(|r| r.reliable && r.success).count();
-    let share = |k: usize, n: usize| fmt(100.0 * k as f64 / n as f64, 1);
-    let _ = writeln!(
-        s,
-        "\nReliable flag: {flagged} trials flagged reliable, {both} of them correct (precision {} %); \
-         {correct} correct, {both} of them flagged reliable ({} %).\n",
-        share(both, flagged),
-        share(both, correct)
-    );
-}
-
-fn csv_text(records: &[TrialRecord]) -> String {
-    let mut s = String::from(
-        "benchmark,scene,ref_id,src_id,trial,pose,seed,success,rre_deg,rte_m,inlier_ratio,covariance_error,reliable,num_correspondences,time_ms,error",
-    );
-    for i in 0..3 {
-        for j in 0..3 {
-            let _ = write!(s, ",src_rot{i}{j}");
-        }
-    }
-    for i in 0..3 {
-        for j in 0..3 {
-            let _ = write!(s, ",ref_rot{i}{j}");
-        }
-    }
-    for i in 0..4 {
-        for j in 0..4 {
-            let _ = write!(s, ",est{i}{j}");
-        }
-    }
-    s.push('\n');
-    for r in records {
-        let _ = write!(
-            s,
-            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
-            r.benchmark,
-            r.scene,
-            r.ref_id,
-            r.src_id,
-            r.trial,
-            r.pose.as_deref().unwrap_or(""),
-            r.seed,
-            r.success,
-            r.rre_deg,
-            r.rte_m,
-            r.inlier_ratio,
-            r.covariance_error.map_or(String::new(), |c| c.to_string()),
-            r.reliable,
-            r.num_correspondences,
-            r.time_ms,
-            r.error.as_deref().unwrap_or("").replace([',', '\n'], ";"),
-        );
-        for row in &r.src_rotation {
-            for v in row {
-                let _ = write!(s, ",{v}");
-            }
-        }
-        for row in &r.ref_rotation {
-            for v in row {
-                let _ = write!(s, ",{v}");
-            }
-        }
-        for row in &r.est_ref_from_src {
-            for v in row {
-                let _ = write!(s, ",{v}");
-            }
-        }
-        s.push('\n');
-    }
-    s
 }

@@ -15,6 +15,9 @@ use se3et::{
 /// Registration methods on the command line.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum MethodArg {
+    /// Both methods on the pair, every hypothesis verified on the clouds, the best one returned
+    /// (needs the `network` feature; the network flags apply to its network).
+    Auto,
     /// Classical global pipeline: voxel, normals, FPFH, mutual matching, RANSAC, point-to-plane ICP.
     Fpfh,
     /// The SE3ET network: the shipped model unless --config/--weights name another (needs the
@@ -26,7 +29,7 @@ pub enum MethodArg {
 #[derive(Debug, Clone, clap::Args)]
 pub struct MethodArgs {
     /// Registration method.
-    #[arg(long, value_enum, default_value_t = MethodArg::Fpfh)]
+    #[arg(long, value_enum, default_value_t = MethodArg::Auto)]
     pub method: MethodArg,
     /// Voxel size of the FPFH pipeline: `auto` (chosen from the two clouds' point spacing,
     /// extent and point count) or metres; its radii and thresholds scale with it.
@@ -80,9 +83,105 @@ impl MethodArgs {
         src: &PointCloud,
         seed: u64,
     ) -> anyhow::Result<RegistrationResult> {
-        Ok(self
-            .register_poses(&Prepared::Nothing, ref_, src, seed, None)?
-            .remove(0))
+        let mut results = self.register_labelled(&Prepared::Nothing, ref_, src, seed, None)?;
+        results.remove(0).1.map_err(anyhow::Error::msg)
+    }
+
+    /// The labels of [`Self::register_labelled`]'s results, in order: `None` for a method's
+    /// own estimate alone; with `poses`, the estimators; for `auto`, `auto` then the FPFH
+    /// pipeline's and the network's estimators' own results (`fpfh`, `se3et/lgr`, ...).
+    pub fn labels(&self, poses: Option<&[PoseChoice]>) -> Vec<Option<String>> {
+        match (self.method, poses) {
+            (MethodArg::Auto, _) => {
+                #[cfg(feature = "network")]
+                let network = poses.map_or_else(|| self.auto_config().network_poses, <[_]>::to_vec);
+                #[cfg(not(feature = "network"))]
+                let network = poses.map_or_else(Vec::new, <[_]>::to_vec);
+                ["auto".to_string(), "fpfh".to_string()]
+                    .into_iter()
+                    .chain(network.iter().map(|p| format!("se3et/{p}")))
+                    .map(Some)
+                    .collect()
+            }
+            (_, Some(poses)) => poses.iter().map(|p| Some(p.to_string())).collect(),
+            (_, None) => vec![None],
+        }
+    }
+
+    #[cfg(feature = "network")]
+    /// The `auto` method's settings these flags select (its FPFH pipeline's as `--voxel-size`,
+    /// `--no-icp` and `--seed` say).
+    pub fn auto_config(&self) -> se3et::auto::AutoConfig {
+        se3et::auto::AutoConfig {
+            fpfh: self.fpfh_config(),
+            ..se3et::auto::AutoConfig::default()
+        }
+    }
+
+    /// [`Self::register_poses`] with one labelled outcome per entry of [`Self::labels`]; for
+    /// `auto`, a component that failed while the answer did not is an `Err` of its own.
+    ///
+    /// # Errors
+    /// When the method fails as a whole.
+    pub fn register_labelled(
+        &self,
+        prepared: &Prepared,
+        ref_: &PointCloud,
+        src: &PointCloud,
+        seed: u64,
+        poses: Option<&[PoseChoice]>,
+    ) -> anyhow::Result<Labelled> {
+        let labels = self.labels(poses);
+        if self.method != MethodArg::Auto {
+            let results = self.register_poses(prepared, ref_, src, seed, poses)?;
+            return Ok(labels
+                .into_iter()
+                .zip(results.into_iter().map(Ok))
+                .collect());
+        }
+        #[cfg(feature = "network")]
+        {
+            let loaded;
+            let network = match prepared {
+                Prepared::Network(network) => network.as_ref(),
+                Prepared::Nothing => {
+                    loaded = se3et::network::LoadedNetwork::load(&self.network_options(self.seed))?;
+                    &loaded
+                }
+            };
+            let mut config = self.auto_config();
+            config.fpfh.seed = seed;
+            if let Some(poses) = poses {
+                config.network_poses = poses.to_vec();
+            }
+            let outcome = se3et::auto::register_auto(
+                network,
+                ref_,
+                src,
+                &self.network_options(self.seed),
+                &config,
+            )?;
+            let failed = |what: &str| {
+                Err(format!(
+                    "{what} gave no estimate (see the auto result's warnings)"
+                ))
+            };
+            let mut outcomes = vec![
+                Ok(outcome.result),
+                outcome.fpfh.ok_or(()).or_else(|()| failed("FPFH")),
+            ];
+            let mut network = outcome.network.into_iter();
+            outcomes.extend(
+                (2..labels.len())
+                    .map(|_| network.next().ok_or(()).or_else(|()| failed("the network"))),
+            );
+            Ok(labels.into_iter().zip(outcomes).collect())
+        }
+        #[cfg(not(feature = "network"))]
+        anyhow::bail!(
+            "this build of se3et has no network, which --method auto needs: rebuild with the \
+             default `network` feature, or use --method fpfh"
+        )
     }
 
     /// What to load once before registering many pairs: the network of `--method se3et` (with
@@ -93,7 +192,7 @@ impl MethodArgs {
     pub fn prepare(&self) -> anyhow::Result<Prepared> {
         match self.method {
             #[cfg(feature = "network")]
-            MethodArg::Se3et => Ok(Prepared::Network(Box::new(
+            MethodArg::Se3et | MethodArg::Auto => Ok(Prepared::Network(Box::new(
                 se3et::network::LoadedNetwork::load(&self.network_options(self.seed))?,
             ))),
             _ => Ok(Prepared::Nothing),
@@ -112,16 +211,15 @@ impl MethodArgs {
         }
     }
 
-    /// [`Self::register`], with one result per pose estimator of `poses` (the learned method
-    /// only: one forward, then each estimator on its correspondences); `None` gives the
-    /// method's own estimate alone. The network is `prepared`'s when it holds one
-    /// ([`Self::prepare`]), else loaded for this call (its `timings_ms` then have `load`).
-    ///
-    /// This is the one method dispatch of the command line.
+    /// One result per pose estimator of `poses` (the learned method only: one forward, then
+    /// each estimator on its correspondences); `None` gives the method's own estimate alone.
+    /// The network is `prepared`'s when it holds one ([`Self::prepare`]), else loaded for this
+    /// call (its `timings_ms` then have `load`). `auto` goes through [`Self::register_labelled`],
+    /// the one method dispatch of the command line.
     ///
     /// # Errors
     /// When the method fails or is not available, or `poses` is given for FPFH.
-    pub fn register_poses(
+    fn register_poses(
         &self,
         prepared: &Prepared,
         ref_: &PointCloud,
@@ -130,6 +228,9 @@ impl MethodArgs {
         poses: Option<&[PoseChoice]>,
     ) -> anyhow::Result<Vec<RegistrationResult>> {
         match self.method {
+            MethodArg::Auto => {
+                anyhow::bail!("the auto method has labelled results: register_labelled runs it")
+            }
             MethodArg::Fpfh => {
                 anyhow::ensure!(
                     poses.is_none(),
@@ -165,6 +266,10 @@ impl MethodArgs {
         }
     }
 }
+
+/// The outcomes of [`MethodArgs::register_labelled`]: a label (see [`MethodArgs::labels`]) and
+/// the result, or why that component gave none.
+pub type Labelled = Vec<(Option<String>, Result<RegistrationResult, String>)>;
 
 /// What a command loads once for many registrations ([`MethodArgs::prepare`]).
 pub enum Prepared {
@@ -233,7 +338,7 @@ pub fn read_matrix_file(path: &Path) -> anyhow::Result<Isometry3<f64>> {
 /// # Errors
 /// When the file cannot be read or parsed.
 pub fn read_cloud(path: &Path) -> anyhow::Result<PointCloud> {
-    se3et::cloud::io::read(path).with_context(|| format!("cannot read cloud {}", path.display()))
+    se3et::read_cloud(path).with_context(|| format!("cannot read cloud {}", path.display()))
 }
 
 /// `cloud` with points (and normals) moved by `t`.
@@ -309,6 +414,33 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         )?;
     }
     writeln!(out, "{}", summary_line(&result))?;
+    if let Some(chosen) = result.hypotheses.iter().find(|h| h.chosen) {
+        writeln!(
+            out,
+            "chosen hypothesis: {} (score {:.3}); all, by score:",
+            chosen.source, chosen.score.score
+        )?;
+        let mut ranked: Vec<_> = result.hypotheses.iter().collect();
+        ranked.sort_by(|a, b| b.score.score.total_cmp(&a.score.score));
+        for h in ranked {
+            writeln!(
+                out,
+                "  {:<20} score {:.3}  normals {:.3}  overlap@1/2/3 spacings {:.3}/{:.3}/{:.3}  coverage {:.2}{}",
+                h.source,
+                h.score.score,
+                h.score.normal_fit,
+                h.score.overlap[0],
+                h.score.overlap[1],
+                h.score.overlap[2],
+                h.score.plausibility.coverage,
+                if h.score.plausibility.passed() {
+                    ""
+                } else {
+                    "  [implausible]"
+                }
+            )?;
+        }
+    }
     for w in &result.warnings {
         writeln!(out, "warning: {w}")?;
     }
@@ -348,6 +480,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             &config,
             path,
         )?;
+        if let Some(chosen) = result.hypotheses.iter().find(|h| h.chosen) {
+            writeln!(
+                out,
+                "the picture shows the `{}` hypothesis (the auto answer)",
+                chosen.source
+            )?;
+        }
     }
     Ok(())
 }
