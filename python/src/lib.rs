@@ -74,20 +74,25 @@ create_exception!(
 );
 
 /// The exception class name of an error chain: the first typed error found, from the outermost.
+/// The exception class of a cloud reader's error.
+fn cloud_error_kind(error: &CloudError) -> &'static str {
+    match error {
+        CloudError::Io { .. } => "IoError",
+        CloudError::NonFinitePoint { .. }
+        | CloudError::EmptyCloud { .. }
+        | CloudError::InvalidVoxelSize { .. } => "InvalidInputError",
+        CloudError::InvalidConfig { .. } => "ConfigError",
+        _ => "FormatError",
+    }
+}
+
 fn classify(error: &anyhow::Error) -> &'static str {
     for cause in error.chain() {
         if let Some(e) = cause.downcast_ref::<BindingError>() {
             return e.kind;
         }
         if let Some(e) = cause.downcast_ref::<CloudError>() {
-            return match e {
-                CloudError::Io { .. } => "IoError",
-                CloudError::NonFinitePoint { .. }
-                | CloudError::EmptyCloud { .. }
-                | CloudError::InvalidVoxelSize { .. } => "InvalidInputError",
-                CloudError::InvalidConfig { .. } => "ConfigError",
-                _ => "FormatError",
-            };
+            return cloud_error_kind(e);
         }
         if let Some(e) = cause.downcast_ref::<ModelError>() {
             return match e {
@@ -115,12 +120,12 @@ fn classify(error: &anyhow::Error) -> &'static str {
             };
         }
         if let Some(e) = cause.downcast_ref::<DataError>() {
-            match e {
-                DataError::Io { .. } => return "IoError",
-                // A cloud reader's error: classified by its own kind, the next cause.
-                DataError::Cloud(_) => {}
-                _ => return "FormatError",
-            }
+            return match e {
+                DataError::Io { .. } => "IoError",
+                // A cloud reader's error (`.pth` aside, `read_cloud` reads through the cloud crate).
+                DataError::Cloud(inner) => cloud_error_kind(inner),
+                _ => "FormatError",
+            };
         }
         if let Some(e) = cause.downcast_ref::<RenderError>() {
             return match e {

@@ -58,7 +58,7 @@ def test_missing_and_malformed_files(tmp_path, cloud):
 def test_bad_options_raise_config_errors(cloud):
     with pytest.raises(se3et.ConfigError, match="unknown fpfh option"):
         se3et.register(cloud, cloud, method="fpfh", voxel_sise=0.05)
-    with pytest.raises(se3et.ConfigError, match=r"unknown auto option\(s\) \['voxel_sise'\]"):
+    with pytest.raises(se3et.ConfigError, match=r'unknown auto option\(s\) \["voxel_sise"\]'):
         se3et.register(cloud, cloud, voxel_sise=0.05)
     with pytest.raises(se3et.ConfigError, match="unknown method"):
         se3et.register(cloud, cloud, method="icp")
