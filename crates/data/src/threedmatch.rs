@@ -212,17 +212,21 @@ pub fn read_split(path: &Path) -> Result<Vec<String>> {
     Ok(scenes)
 }
 
+/// Whether `path` names a `.pth` fragment (a torch-saved array, the benchmark's distribution
+/// format), which [`read_fragment`] reads and the cloud crate's readers do not.
+pub fn is_pth(path: &Path) -> bool {
+    path.extension()
+        .and_then(|e| e.to_str())
+        .is_some_and(|e| e.eq_ignore_ascii_case("pth"))
+}
+
 /// Reads a fragment: legacy `.pth` (torch-saved numpy array) or any format of
 /// [`se3et_cloud::io`] (`.npy`, `.ply`, ...).
 ///
 /// # Errors
 /// The reader's typed errors; every result is non-empty with finite coordinates.
 pub fn read_fragment(path: &Path) -> Result<Vec<[f32; 3]>> {
-    let is_pth = path
-        .extension()
-        .and_then(|e| e.to_str())
-        .is_some_and(|e| e.eq_ignore_ascii_case("pth"));
-    let points = if is_pth {
+    let points = if is_pth(path) {
         torch::read_pth_points(path)?
     } else {
         se3et_cloud::io::read(path)?.points

@@ -240,11 +240,7 @@ pub fn load_fragment(
 /// # Errors
 /// When the file is missing, malformed or empty, naming it.
 pub fn read_cloud(path: &std::path::Path) -> Result<PointCloud, se3et_data::DataError> {
-    let is_pth = path
-        .extension()
-        .and_then(|e| e.to_str())
-        .is_some_and(|e| e.eq_ignore_ascii_case("pth"));
-    if is_pth {
+    if se3et_data::threedmatch::is_pth(path) {
         Ok(PointCloud::from_points(
             se3et_data::threedmatch::read_fragment(path)?,
         ))

@@ -73,14 +73,6 @@ pub struct Args {
     pub output_args: OutputArgs,
 }
 
-/// Whether `path` is a 3DMatch benchmark fragment (`.pth`, a torch-saved array), which the
-/// cloud crate's readers do not know and `se3et::read_cloud` does.
-pub fn is_pth(path: &std::path::Path) -> bool {
-    path.extension()
-        .and_then(|e| e.to_str())
-        .is_some_and(|e| e.eq_ignore_ascii_case("pth"))
-}
-
 /// Reads the input of `convert` and `downsample`: `.pth` fragments (points only) as well as
 /// every format of `se3et_cloud::io` (`in_format` overrides the extension).
 ///
@@ -90,7 +82,7 @@ pub fn read_input(
     path: &std::path::Path,
     in_format: Option<Format>,
 ) -> anyhow::Result<se3et_cloud::PointCloud> {
-    if in_format.is_none() && is_pth(path) {
+    if in_format.is_none() && se3et::data::threedmatch::is_pth(path) {
         return se3et::read_cloud(path).context("cannot read the input");
     }
     Ok(io::read_file(path, in_format)

@@ -246,17 +246,11 @@ impl Journal {
         )
         .with_context(|| format!("cannot write {}", settings_path.display()))?;
         // The journal is rewritten from the records kept, dropping a torn line.
-        let mut text = String::new();
-        for r in &records {
-            text += &serde_json::to_string(r)?;
-            text.push('\n');
-        }
-        std::fs::write(&path, text).with_context(|| format!("cannot write {}", path.display()))?;
-        let file = std::fs::OpenOptions::new()
-            .append(true)
-            .open(&path)
-            .with_context(|| format!("cannot open {}", path.display()))?;
-        Ok((Self { file, path }, records))
+        let file = std::fs::File::create(&path)
+            .with_context(|| format!("cannot write {}", path.display()))?;
+        let mut journal = Self { file, path };
+        journal.append(&records)?;
+        Ok((journal, records))
     }
 
     fn append(&mut self, records: &[TrialRecord]) -> anyhow::Result<()> {

@@ -18,7 +18,7 @@ pub struct Args {
 
 /// Runs `se3et info`: prints the format, point count, bounds per axis and fields.
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let file = if args.format.is_none() && super::convert::is_pth(&args.file) {
+    let file = if args.format.is_none() && se3et::data::threedmatch::is_pth(&args.file) {
         let cloud = se3et::read_cloud(&args.file).context("cannot read the point cloud")?;
         (
             cloud,
