@@ -311,10 +311,11 @@ mod tests {
         assert!(truth.plausibility.passed(), "{truth:?}");
         assert_eq!(truth.score, 1.0 + config.overlap_weight);
 
-        // Half a step along x: the floor and the x-wall slide within themselves, the other wall
-        // moves off its plane by half a step. Brute force over the sample for overlap[0].
+        // One and a half steps along x: the floor and the x-wall slide within themselves, the
+        // other wall moves off its plane by more than a spacing. Brute force over the sample for
+        // overlap[0].
         let shift = Isometry3::from_parts(
-            Translation3::new(0.025, 0.0, 0.0),
+            Translation3::new(0.075, 0.0, 0.0),
             UnitQuaternion::identity(),
         );
         let shifted = verifier.score(&shift).unwrap();
@@ -330,6 +331,7 @@ mod tests {
             .count() as f64
             / sample.len() as f64;
         assert_eq!(shifted.overlap[0], brute);
+        assert!(brute < 1.0, "the moved wall must leave the overlap");
         assert!(shifted.score < truth.score, "{shifted:?}");
 
         // A half turn about the corner's diagonal through the floor: points can land near
