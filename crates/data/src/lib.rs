@@ -3,6 +3,7 @@
 
 pub mod error;
 pub mod kitti;
+pub mod pair_list;
 pub mod pickle;
 pub mod stream;
 pub mod synth;

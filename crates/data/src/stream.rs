@@ -5,10 +5,12 @@ use std::path::PathBuf;
 
 use nalgebra::Isometry3;
 use rand::RngExt;
+use se3et_cloud::voxel::{VoxelMode, voxel_subsample_points};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{DataError, Result};
 use crate::kitti::{self, KittiAugmentation};
+use crate::pair_list;
 use crate::synth::{SyntheticScene, indoor, outdoor, sub_rng};
 use crate::threedmatch::{self, ThreeDMatchAugmentation, apply_point_limit};
 
@@ -69,6 +71,16 @@ pub enum PairSource {
         /// The output directory of `se3et synth`.
         dir: PathBuf,
     },
+    /// A pair list ([`crate::pair_list`]): scans in any format with a pose each, such as the
+    /// pseudo-labelled pairs of `se3et adapt`.
+    PairList {
+        /// The CSV.
+        pairs: PathBuf,
+        /// Voxel-subsample each scan to this size, metres, as registration does (`None`: the
+        /// scans are used as read).
+        #[serde(default)]
+        voxel_size_m: Option<f32>,
+    },
 }
 
 /// Which augmentation the stream applies.
@@ -117,6 +129,7 @@ struct DiskPair {
     ref_from_src: Isometry3<f64>,
     overlap: Option<f64>,
     label: String,
+    voxel_size_m: Option<f32>,
 }
 
 enum Items {
@@ -180,6 +193,7 @@ impl PairStream {
                             ref_from_src: p.ref_from_src()?,
                             overlap: Some(p.overlap),
                             label: format!("{}/{}-{}", p.scene_name, p.ref_frag_id, p.src_frag_id),
+                            voxel_size_m: None,
                         })
                     })
                     .collect::<Result<_>>()?,
@@ -197,6 +211,7 @@ impl PairStream {
                             ref_from_src: p.ref_from_src()?,
                             overlap: None,
                             label: format!("{:02}/{}-{}", p.seq_id, p.ref_frame, p.src_frame),
+                            voxel_size_m: None,
                         })
                     })
                     .collect::<Result<_>>()?,
@@ -216,6 +231,34 @@ impl PairStream {
                             ref_from_src: p.ref_from_src,
                             overlap: p.overlap,
                             label: format!("{}/{}-{}", p.scene, p.ref_id, p.src_id),
+                            voxel_size_m: None,
+                        }
+                    })
+                    .collect(),
+            ),
+            PairSource::PairList {
+                pairs,
+                voxel_size_m,
+            } => Items::Disk(
+                pair_list::read_pair_list(pairs)?
+                    .into_iter()
+                    .map(|p| {
+                        let name = |path: &std::path::Path| {
+                            path.file_stem()
+                                .map_or_else(String::new, |s| s.to_string_lossy().into_owned())
+                        };
+                        DiskPair {
+                            label: format!(
+                                "{}/{}-{}",
+                                p.scene,
+                                name(&p.ref_path),
+                                name(&p.src_path)
+                            ),
+                            ref_path: p.ref_path,
+                            src_path: p.src_path,
+                            ref_from_src: p.ref_from_src,
+                            overlap: p.overlap,
+                            voxel_size_m: *voxel_size_m,
                         }
                     })
                     .collect(),
@@ -341,9 +384,18 @@ impl PairStream {
         match &self.items {
             Items::Disk(v) => {
                 let item = v[a].clone();
+                let read = |path: &std::path::Path| -> Result<Vec<[f32; 3]>> {
+                    let points = threedmatch::read_fragment(path)?;
+                    Ok(match item.voxel_size_m {
+                        Some(voxel) => {
+                            voxel_subsample_points(&points, voxel, VoxelMode::NearestToCentroid)?
+                        }
+                        None => points,
+                    })
+                };
                 Ok(TrainingPair {
-                    ref_points: threedmatch::read_fragment(&item.ref_path)?,
-                    src_points: threedmatch::read_fragment(&item.src_path)?,
+                    ref_points: read(&item.ref_path)?,
+                    src_points: read(&item.src_path)?,
                     ref_from_src: item.ref_from_src,
                     overlap: item.overlap,
                     label: item.label,
@@ -572,5 +624,56 @@ mod tests {
             ),
             Err(DataError::Registration(_))
         ));
+    }
+
+    #[test]
+    fn pair_list_source_reads_scans_of_any_format_and_voxelises_them() {
+        use se3et_cloud::PointCloud;
+        let PairSource::SyntheticIndoor { config, seed, .. } = small_source() else {
+            unreachable!()
+        };
+        let scene = indoor::generate_scene(&config, seed, 0).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let s = &scene.pairs[0];
+        for (id, ext) in [(s.ref_id, "ply"), (s.src_id, "npy")] {
+            let cloud = PointCloud::from_points(scene.fragments[id].clone());
+            se3et_cloud::io::write(dir.path().join(format!("{id}.{ext}")), &cloud).unwrap();
+        }
+        let listed = pair_list::ListedPair {
+            scene: scene.name.clone(),
+            ref_path: format!("{}.ply", s.ref_id).into(),
+            src_path: format!("{}.npy", s.src_id).into(),
+            source: "gt".into(),
+            score: None,
+            overlap: Some(s.overlap),
+            ref_from_src: s.ref_from_src,
+        };
+        let list = dir.path().join("pairs.csv");
+        pair_list::write_pair_list(&list, &[listed]).unwrap();
+        let read = |voxel_size_m| -> TrainingPair {
+            PairStream::new(
+                PairSource::PairList {
+                    pairs: list.clone(),
+                    voxel_size_m,
+                },
+                StreamConfig::default(),
+            )
+            .unwrap()
+            .next()
+            .unwrap()
+            .unwrap()
+        };
+        let raw = read(None);
+        assert_eq!(raw.ref_points, scene.fragments[s.ref_id]);
+        assert_eq!(raw.src_points, scene.fragments[s.src_id]);
+        let voxel = 0.1;
+        let coarse = read(Some(voxel));
+        let expected =
+            voxel_subsample_points(&raw.src_points, voxel, VoxelMode::NearestToCentroid).unwrap();
+        assert_eq!(coarse.src_points, expected);
+        assert!(coarse.src_points.len() < raw.src_points.len());
+        let d = se3::matrix_from_isometry(&coarse.ref_from_src)
+            - se3::matrix_from_isometry(&s.ref_from_src);
+        assert!(d.amax() < 1e-12, "{d}");
     }
 }

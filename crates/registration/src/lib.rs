@@ -2,6 +2,7 @@
 //! the global FPFH pipeline, and the metrics of the SE3ET evaluation (RR, IR, FMR, RRE, RTE).
 
 pub mod benchmark;
+pub mod cycles;
 pub mod error;
 pub mod fpfh;
 pub mod icp;

@@ -9,6 +9,8 @@ pub use se3et_geometry as geometry;
 #[cfg(feature = "network")]
 pub use se3et_model as model;
 #[cfg(feature = "network")]
+pub mod adapt;
+#[cfg(feature = "network")]
 pub mod auto;
 #[cfg(feature = "network")]
 pub mod network;

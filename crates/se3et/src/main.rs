@@ -37,18 +37,26 @@ enum Command {
     Equivariance(commands::equivariance::Args),
     /// Train SE3ET from a training config, or resume a run.
     Train(commands::train::Args),
+    /// Self-train the network on a folder of unlabeled scans, `auto` as the teacher, or resume.
+    Adapt(commands::adapt::Args),
 }
 
 fn main() -> std::process::ExitCode {
+    let cli = Cli::parse();
+    // `adapt` registers thousands of pairs: their per-pair warnings would bury the progress
+    // (the labels journal says what each pair gave); SE3ET_LOG still overrides.
+    let default_level = match cli.command {
+        Command::Adapt(_) => "error",
+        _ => "warn",
+    };
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_env("SE3ET_LOG")
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default_level)),
         )
         .with_writer(std::io::stderr)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
-    let cli = Cli::parse();
     let result = match cli.command {
         Command::Info(args) => commands::info::run(args),
         Command::Convert(args) => commands::convert::run(args),
@@ -58,6 +66,7 @@ fn main() -> std::process::ExitCode {
         Command::Synth(args) => commands::synth::run(args),
         Command::Equivariance(args) => commands::equivariance::run(args),
         Command::Train(args) => commands::train::run(args),
+        Command::Adapt(args) => commands::adapt::run(args),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -38,6 +38,22 @@ pub fn shipped_config() -> anyhow::Result<Se3etConfig> {
     )?)
 }
 
+/// Writes the shipped model's config and weights into `dir` as `model.toml` and
+/// `model.safetensors` (the starting point of a fine-tuning or adaptation run) and returns their
+/// paths.
+///
+/// # Errors
+/// When `dir` cannot be created or written.
+pub fn write_shipped_model(dir: &Path) -> anyhow::Result<(PathBuf, PathBuf)> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let (config, weights) = (dir.join("model.toml"), dir.join("model.safetensors"));
+    std::fs::write(&config, SHIPPED_CONFIG_TOML)
+        .with_context(|| format!("writing {}", config.display()))?;
+    std::fs::write(&weights, SHIPPED_WEIGHTS)
+        .with_context(|| format!("writing {}", weights.display()))?;
+    Ok((config, weights))
+}
+
 /// How the shipped model's files are named in errors.
 fn shipped_source(file: &str) -> PathBuf {
     Path::new("<shipped>").join(SHIPPED_MODEL).join(file)

@@ -299,6 +299,7 @@ impl TrainConfig {
                 *data_root = absolute(base, data_root);
             }
             PairSource::SynthDir { dir } => *dir = absolute(base, dir),
+            PairSource::PairList { pairs, .. } => *pairs = absolute(base, pairs),
             PairSource::SyntheticIndoor { .. } | PairSource::SyntheticOutdoor { .. } => {}
         }
         if let Some(init) = &mut self.init {

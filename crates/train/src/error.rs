@@ -69,6 +69,9 @@ pub enum TrainError {
         /// burn's message.
         message: String,
     },
+    /// The registration method labelling pairs could not be set up.
+    #[error("teacher: {0}")]
+    Teacher(String),
     /// The network failed (config, weights, forward, loss).
     #[error(transparent)]
     Model(#[from] se3et_model::ModelError),

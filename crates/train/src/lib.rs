@@ -12,6 +12,7 @@
 //!     every M steps: validate → log.jsonl + curves.png;  every K steps: checkpoint
 //! ```
 
+pub mod adapt;
 pub mod checkpoint;
 pub mod config;
 pub mod data;

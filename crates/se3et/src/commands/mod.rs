@@ -1,5 +1,6 @@
 //! One module per subcommand, each with its clap `Args` and a `run`.
 
+pub mod adapt;
 pub mod convert;
 pub mod downsample;
 pub mod equivariance;

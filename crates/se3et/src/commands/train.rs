@@ -39,7 +39,7 @@ pub struct Args {
 }
 
 #[cfg(feature = "network")]
-mod imp {
+pub(crate) mod imp {
     use std::io::Write as _;
     use std::sync::Arc;
     use std::sync::atomic::{AtomicBool, Ordering};
@@ -54,9 +54,27 @@ mod imp {
     use super::Args;
 
     /// Draws the bar: loss (running mean), steps/s and ETA; validations print above it.
-    struct Bar {
-        bar: ProgressBar,
-        mean_loss: Option<f64>,
+    pub(crate) struct Bar {
+        pub(crate) bar: ProgressBar,
+        pub(crate) mean_loss: Option<f64>,
+    }
+
+    impl Bar {
+        /// A bar over `total` steps.
+        pub(crate) fn new(total: usize) -> anyhow::Result<Self> {
+            let bar = ProgressBar::new(total as u64);
+            bar.set_style(
+                ProgressStyle::with_template(
+                    "{bar:30} {pos}/{len} steps  {per_sec}  eta {eta}  {msg}",
+                )
+                .context("progress template")?,
+            );
+            bar.enable_steady_tick(Duration::from_millis(500));
+            Ok(Self {
+                bar,
+                mean_loss: None,
+            })
+        }
     }
 
     impl TrainObserver for Bar {
@@ -113,7 +131,7 @@ mod imp {
     /// earlier run of this function, or by a user who wants other settings): jemalloc reads
     /// it once, before `main`.
     #[cfg(all(unix, not(target_env = "msvc")))]
-    fn with_training_allocator() -> anyhow::Result<()> {
+    pub(crate) fn with_training_allocator() -> anyhow::Result<()> {
         use std::os::unix::process::CommandExt as _;
         if std::env::var_os(MALLOC_CONF_VAR).is_some() {
             return Ok(());
@@ -127,7 +145,7 @@ mod imp {
     }
 
     #[cfg(not(all(unix, not(target_env = "msvc"))))]
-    fn with_training_allocator() -> anyhow::Result<()> {
+    pub(crate) fn with_training_allocator() -> anyhow::Result<()> {
         Ok(())
     }
 
@@ -175,16 +193,7 @@ mod imp {
             }
             _ => anyhow::bail!("give --config and --out, or --resume"),
         };
-        let bar = ProgressBar::new(trainer.config().steps as u64);
-        bar.set_style(
-            ProgressStyle::with_template("{bar:30} {pos}/{len} steps  {per_sec}  eta {eta}  {msg}")
-                .context("progress template")?,
-        );
-        bar.enable_steady_tick(Duration::from_millis(500));
-        let mut observer = Bar {
-            bar,
-            mean_loss: None,
-        };
+        let mut observer = Bar::new(trainer.config().steps)?;
         let outcome = trainer.run(args.stop_at, &stop, &mut observer);
         observer.bar.finish_and_clear();
         let outcome = outcome?;

@@ -1,0 +1,221 @@
+//! The scans `se3et adapt` learns from and the candidate pairs among them: a folder whose
+//! subfolders are scenes (or a folder of scans, one scene), scans in file-name order with numbers
+//! compared as numbers (`scan_2` before `scan_10`), pairs only within a scene.
+
+use std::cmp::Ordering;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Result, TrainError};
+
+/// File extensions of the scan formats se3et reads.
+pub const SCAN_EXTENSIONS: [&str; 6] = ["ply", "pcd", "npy", "xyz", "bin", "pth"];
+
+/// One scene: its name (the folder's) and its scans in order.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Scene {
+    /// Folder name.
+    pub name: String,
+    /// Scan files, ordered by [`natural_cmp`] of their names.
+    pub scans: Vec<PathBuf>,
+}
+
+/// A candidate pair: scans `ref_index` and `src_index` of scene `scene` (indices into its scans).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Candidate {
+    /// Scene name.
+    pub scene: String,
+    /// Index of the reference scan in the scene.
+    pub ref_index: usize,
+    /// Index of the source scan in the scene.
+    pub src_index: usize,
+    /// The reference scan.
+    pub ref_path: PathBuf,
+    /// The source scan.
+    pub src_path: PathBuf,
+}
+
+/// Orders names with runs of digits compared by value, the rest byte-wise.
+pub fn natural_cmp(a: &str, b: &str) -> Ordering {
+    fn chunks(s: &str) -> Vec<(bool, &str)> {
+        let mut out = Vec::new();
+        let mut start = 0;
+        let bytes = s.as_bytes();
+        for i in 1..=bytes.len() {
+            if i == bytes.len() || bytes[i].is_ascii_digit() != bytes[start].is_ascii_digit() {
+                out.push((bytes[start].is_ascii_digit(), &s[start..i]));
+                start = i;
+            }
+        }
+        out
+    }
+    let (ca, cb) = (chunks(a), chunks(b));
+    for ((da, sa), (db, sb)) in ca.iter().zip(&cb) {
+        let order = if *da && *db {
+            let (ta, tb) = (sa.trim_start_matches('0'), sb.trim_start_matches('0'));
+            ta.len().cmp(&tb.len()).then_with(|| ta.cmp(tb))
+        } else {
+            sa.cmp(sb)
+        };
+        if order != Ordering::Equal {
+            return order;
+        }
+    }
+    ca.len().cmp(&cb.len()).then_with(|| a.cmp(b))
+}
+
+fn read_dir_sorted(dir: &Path) -> Result<Vec<PathBuf>> {
+    let io = |source| TrainError::Io {
+        path: dir.to_path_buf(),
+        source,
+    };
+    let mut entries: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map_err(io)?
+        .map(|e| e.map(|e| e.path()).map_err(io))
+        .collect::<Result<_>>()?;
+    entries.sort_by(|a, b| {
+        natural_cmp(
+            &a.file_name().unwrap_or_default().to_string_lossy(),
+            &b.file_name().unwrap_or_default().to_string_lossy(),
+        )
+    });
+    Ok(entries)
+}
+
+fn is_scan(path: &Path) -> bool {
+    path.is_file()
+        && path
+            .extension()
+            .and_then(|e| e.to_str())
+            .is_some_and(|e| SCAN_EXTENSIONS.contains(&e.to_ascii_lowercase().as_str()))
+}
+
+/// The scenes under `root`: each subfolder holding scans is a scene; scans directly in `root`
+/// form one more scene named after `root`.
+///
+/// # Errors
+/// [`TrainError::Io`] for an unreadable folder; [`TrainError::Config`] when no scene has two scans.
+pub fn find_scenes(root: &Path) -> Result<Vec<Scene>> {
+    let entries = read_dir_sorted(root)?;
+    let mut scenes = Vec::new();
+    let own: Vec<PathBuf> = entries.iter().filter(|p| is_scan(p)).cloned().collect();
+    if !own.is_empty() {
+        let name = root
+            .file_name()
+            .map_or_else(|| "scans".into(), |n| n.to_string_lossy().into_owned());
+        scenes.push(Scene { name, scans: own });
+    }
+    for dir in entries.iter().filter(|p| p.is_dir()) {
+        let scans: Vec<PathBuf> = read_dir_sorted(dir)?
+            .into_iter()
+            .filter(|p| is_scan(p))
+            .collect();
+        if !scans.is_empty() {
+            scenes.push(Scene {
+                name: dir
+                    .file_name()
+                    .unwrap_or_default()
+                    .to_string_lossy()
+                    .into_owned(),
+                scans,
+            });
+        }
+    }
+    if !scenes.iter().any(|s| s.scans.len() >= 2) {
+        return Err(TrainError::Config(format!(
+            "{}: no folder holds two scans ({}) to pair",
+            root.display(),
+            SCAN_EXTENSIONS.join(", ")
+        )));
+    }
+    Ok(scenes)
+}
+
+/// Every pair `i < j` of each scene with `j - i <= max_gap` (`None`: every pair), scene by scene.
+pub fn candidate_pairs(scenes: &[Scene], max_gap: Option<usize>) -> Vec<Candidate> {
+    let mut out = Vec::new();
+    for scene in scenes {
+        let n = scene.scans.len();
+        for i in 0..n {
+            let last = max_gap.map_or(n, |g| (i + g + 1).min(n));
+            for j in i + 1..last {
+                out.push(Candidate {
+                    scene: scene.name.clone(),
+                    ref_index: i,
+                    src_index: j,
+                    ref_path: scene.scans[i].clone(),
+                    src_path: scene.scans[j].clone(),
+                });
+            }
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_sort_with_numbers_by_value() {
+        let mut names = vec![
+            "cloud_bin_10.pth",
+            "cloud_bin_2.pth",
+            "cloud_bin_1.pth",
+            "a.ply",
+            "cloud_bin_02.pth",
+        ];
+        names.sort_by(|a, b| natural_cmp(a, b));
+        assert_eq!(
+            names,
+            [
+                "a.ply",
+                "cloud_bin_1.pth",
+                "cloud_bin_02.pth",
+                "cloud_bin_2.pth",
+                "cloud_bin_10.pth"
+            ]
+        );
+    }
+
+    #[test]
+    fn scenes_are_subfolders_and_pairs_stay_within_a_scene_and_the_gap() {
+        let dir = tempfile::tempdir().unwrap();
+        for (scene, n) in [("kitchen", 4), ("hall", 2), ("empty", 0)] {
+            let d = dir.path().join(scene);
+            std::fs::create_dir(&d).unwrap();
+            for k in 0..n {
+                std::fs::write(d.join(format!("scan_{k}.ply")), "").unwrap();
+            }
+            std::fs::write(d.join("notes.txt"), "").unwrap();
+        }
+        let scenes = find_scenes(dir.path()).unwrap();
+        let names: Vec<&str> = scenes.iter().map(|s| s.name.as_str()).collect();
+        assert_eq!(names, ["hall", "kitchen"]);
+        let all = candidate_pairs(&scenes, None);
+        assert_eq!(all.len(), 1 + 6);
+        let near = candidate_pairs(&scenes, Some(1));
+        let kitchen: Vec<(usize, usize)> = near
+            .iter()
+            .filter(|c| c.scene == "kitchen")
+            .map(|c| (c.ref_index, c.src_index))
+            .collect();
+        assert_eq!(kitchen, [(0, 1), (1, 2), (2, 3)]);
+        assert!(
+            near.iter()
+                .all(|c| c.ref_path.parent() == c.src_path.parent())
+        );
+
+        let lonely = tempfile::tempdir().unwrap();
+        std::fs::write(lonely.path().join("one.ply"), "").unwrap();
+        assert!(matches!(
+            find_scenes(lonely.path()),
+            Err(TrainError::Config(_))
+        ));
+        assert!(matches!(
+            find_scenes(&lonely.path().join("missing")),
+            Err(TrainError::Io { .. })
+        ));
+    }
+}
