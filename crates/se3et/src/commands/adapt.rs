@@ -48,8 +48,6 @@ pub struct Args {
 #[cfg(feature = "network")]
 mod imp {
     use std::io::Write as _;
-    use std::sync::Arc;
-    use std::sync::atomic::{AtomicBool, Ordering};
     use std::time::Duration;
 
     use anyhow::Context as _;
@@ -63,7 +61,7 @@ mod imp {
     };
 
     use super::Args;
-    use crate::commands::train::imp::{Bar, with_training_allocator};
+    use crate::commands::train::imp::{Bar, stop_on_signal, with_training_allocator};
 
     struct Progress {
         labels: Option<ProgressBar>,
@@ -207,10 +205,7 @@ mod imp {
 
     pub fn run(args: Args) -> anyhow::Result<()> {
         with_training_allocator()?;
-        let stop = Arc::new(AtomicBool::new(false));
-        let flag = Arc::clone(&stop);
-        ctrlc::set_handler(move || flag.store(true, Ordering::SeqCst))
-            .context("installing the Ctrl-C / SIGTERM handler")?;
+        let stop = stop_on_signal()?;
         let (mut adapter, run_dir) = match &args.resume {
             Some(dir) => (
                 Adapter::resume(dir).with_context(|| format!("resuming {}", dir.display()))?,

@@ -149,12 +149,19 @@ pub(crate) mod imp {
         Ok(())
     }
 
-    pub fn run(args: Args) -> anyhow::Result<()> {
-        with_training_allocator()?;
+    /// The flag Ctrl-C and SIGTERM set: a long run finishes its current step (or pair), saves
+    /// and exits cleanly.
+    pub(crate) fn stop_on_signal() -> anyhow::Result<Arc<AtomicBool>> {
         let stop = Arc::new(AtomicBool::new(false));
         let flag = Arc::clone(&stop);
         ctrlc::set_handler(move || flag.store(true, Ordering::SeqCst))
             .context("installing the Ctrl-C / SIGTERM handler")?;
+        Ok(stop)
+    }
+
+    pub fn run(args: Args) -> anyhow::Result<()> {
+        with_training_allocator()?;
+        let stop = stop_on_signal()?;
 
         let (mut trainer, run_dir) = match (&args.resume, &args.config, &args.out) {
             (Some(dir), _, _) => (
