@@ -99,7 +99,8 @@ pub(crate) mod imp {
 
         fn on_validation(&mut self, r: &ValidationRecord) {
             let m = &r.metrics;
-            self.bar.println(format!(
+            // `println` is dropped when stderr is not a terminal (a log file): suspend instead.
+            let line = format!(
                 "step {} validation ({}, {} pairs): loss {:.3}  PIR {:.3}  IR {:.3}  FMR {:.3}  RR {:.3}  RRE {}  RTE {}",
                 r.step,
                 r.set,
@@ -111,7 +112,8 @@ pub(crate) mod imp {
                 m.rr,
                 m.rre_deg.map_or("-".into(), |v| format!("{v:.2} deg")),
                 m.rte_m.map_or("-".into(), |v| format!("{v:.3} m")),
-            ));
+            );
+            self.bar.suspend(|| eprintln!("{line}"));
         }
     }
 
