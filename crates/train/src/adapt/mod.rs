@@ -398,7 +398,8 @@ impl Adapter {
     }
 
     /// Runs the remaining rounds, or until global step `stop_at`, or until `stop` is set
-    /// (checked after every pair and every step). `gt` only adds `gt_report.json`.
+    /// (checked after every pair and every step). `gt` only adds `gt_report.json` (once per
+    /// round).
     ///
     /// # Errors
     /// Teacher construction, file, training and config errors; a round without any kept label.
@@ -441,6 +442,9 @@ impl Adapter {
             }
             let summary: RoundSummary = read_json(&dir.join(SUMMARY_FILE))?;
             let report = match gt {
+                Some(_) if dir.join(GT_REPORT_FILE).is_file() => {
+                    Some(read_json(&dir.join(GT_REPORT_FILE))?)
+                }
                 Some(gt) => Some(self.gt_report(round, gt)?),
                 None => None,
             };
