@@ -179,9 +179,8 @@ impl PseudoLabel {
         overlap: Option<f64>,
         source: String,
     ) -> Self {
-        let m = se3::matrix_from_isometry(ref_from_src);
         Self {
-            ref_from_src: std::array::from_fn(|r| std::array::from_fn(|c| m[(r, c)])),
+            ref_from_src: se3et_registration::pipeline::matrix_rows(ref_from_src),
             reliable,
             score,
             overlap,
