@@ -14,14 +14,16 @@ use std::cell::RefCell;
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::nn::LinearConfig;
 use burn::prelude::*;
-use burn::tensor::{Distribution, TensorData};
+use burn::tensor::TensorData;
 use se3et_cloud::pyramid::{PyramidConfig, build_pyramid};
 use se3et_model::backbone::{
     BackboneConfig, BackboneInput, ConvGeometry, GroupNormEpn, KpConvInterSo3, NeighborIndices,
     WeightParametrization, max_pool, residual_join,
 };
 use se3et_model::host;
-use se3et_model::test_util::{demo_crop, tensor_values, tiny_cloud};
+use se3et_model::test_util::{
+    DeterministicParams, demo_crop, tensor_values, tiny_cloud, uniform_values,
+};
 use se3et_model::transformer::embedding::EmbeddingConfig;
 use se3et_model::transformer::{
     AngleReduction, DEFAULT_ANGLE_TABLE_STEP, DEFAULT_DISTANCE_TABLE_STEP,
@@ -35,14 +37,13 @@ fn tensor<const D: usize>(values: &[f32], shape: [usize; D]) -> Tensor<D> {
     Tensor::from_data(TensorData::new(values.to_vec(), shape), &device())
 }
 
+/// Values drawn from a local stream, not the device's global RNG: tests run in parallel, and a
+/// seed set by one could land between another's seed and its draw.
 fn random(count: usize, seed: u64) -> Vec<f32> {
-    let device = Device::flex();
-    device.seed(seed);
-    tensor_values(&Tensor::<1>::random(
-        [count],
-        Distribution::Uniform(-1.0, 1.0),
-        &device,
-    ))
+    uniform_values(count, seed)
+        .into_iter()
+        .map(|v| v as f32)
+        .collect()
 }
 
 /// `Σ R ⊙ y` in `f64` on the host.
@@ -368,7 +369,6 @@ fn backbone_parameter_gradients_fused_match_composed() {
         WeightParametrization::Equivariant,
         WeightParametrization::Reference,
     ] {
-        device().seed(90);
         let config = BackboneConfig {
             init_dim: 8,
             output_dim: 16,
@@ -376,7 +376,13 @@ fn backbone_parameter_gradients_fused_match_composed() {
             ..BackboneConfig::se3et_3dmatch()
         }
         .with_parametrization(parametrization);
-        let backbone = config.init(&device()).expect("config");
+        let backbone = config
+            .init(&device())
+            .expect("config")
+            .map(&mut DeterministicParams {
+                seed: 90,
+                stride: 7919,
+            });
         let gradients = || {
             let out = backbone.forward(&input).expect("forward");
             let (f, c) = (out.feats_f, out.feats_c);
@@ -396,11 +402,13 @@ fn backbone_parameter_gradients_fused_match_composed() {
         let composed = host::composed(gradients);
         assert_eq!(fused.len(), composed.len());
         for (i, (f, c)) in fused.iter().zip(&composed).enumerate() {
-            // Both paths are f32 and sum in different orders; through the 14 GroupNorms the
-            // relative differences reach ~1e-3 (a wrong backward is off by O(1)).
+            // Both paths are f32 and sum in different orders. Backpropagated through the 14
+            // GroupNorms the differences grow to 3e-3 in the first stage's parameters here
+            // (~1e-6 in the last stage's; over seven seeds of `rf`, 2e-4 to 6.3e-3, hence the
+            // bound 1e-2); a wrong backward is off by O(1).
             let e = relative_error(f, c);
             assert!(
-                e <= 5e-3,
+                e <= 1e-2,
                 "{parametrization:?} parameter {i}: fused vs composed error {e:e}"
             );
         }

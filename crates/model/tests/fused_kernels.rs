@@ -4,14 +4,13 @@
 
 use burn::module::{Module, Param};
 use burn::prelude::*;
-use burn::tensor::Distribution;
 use se3et_cloud::pyramid::{PyramidConfig, build_pyramid};
 use se3et_model::backbone::{
     BackboneConfig, BackboneInput, ConvGeometry, GroupNormEpn, GroupNormParams, NeighborIndices,
     WeightParametrization, max_pool,
 };
 use se3et_model::host;
-use se3et_model::test_util::{demo_crop, tensor_values};
+use se3et_model::test_util::{demo_crop, tensor_values, uniform_values};
 
 fn fused() -> Device {
     Device::flex()
@@ -33,10 +32,14 @@ fn relative_error(actual: &[f32], expected: &[f32]) -> f64 {
     diff / scale.max(f64::MIN_POSITIVE)
 }
 
+/// Values drawn from a local stream, not the device's global RNG: tests run in parallel, and a
+/// seed set by one could land between another's seed and its draw.
 fn random<const D: usize>(shape: [usize; D], seed: u64) -> TensorData {
-    let device = fused();
-    device.seed(seed);
-    Tensor::<D>::random(shape, Distribution::Uniform(-1.0, 1.0), &device).into_data()
+    let values: Vec<f32> = uniform_values(shape.iter().product(), seed)
+        .into_iter()
+        .map(|v| v as f32)
+        .collect();
+    TensorData::new(values, shape)
 }
 
 #[test]
