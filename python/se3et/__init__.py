@@ -47,6 +47,7 @@ __all__ = [
     "WeightsError",
     "evaluate",
     "get_num_threads",
+    "models",
     "read_cloud",
     "read_pairs",
     "register",
@@ -95,10 +96,11 @@ def register(ref: CloudLike, src: CloudLike, method: str = "auto", **options: An
     unknown ones raise ``ConfigError``.
 
     ``method="se3et"``: the network, loaded for this call (use ``Model`` to load it once): the
-    model shipped with se3et (``models/se3et-i2-synth``, embedded) unless options name another:
-    ``config`` (TOML path) with ``weights`` (safetensors path), ``weights`` alone (with the
-    shipped config), or ``random_init=True`` with ``seed`` (random weights give meaningless
-    estimates, flagged in ``warnings`` and ``reliable=False``); ``profile``.
+    default shipped model (``models/se3et-i2-adapt3dm``, embedded; ``models()`` lists them) unless
+    options name another: ``model`` (a shipped model's name), ``config`` (TOML path) with
+    ``weights`` (safetensors path), ``weights`` alone (with the shipped model's config), or
+    ``random_init=True`` with ``seed`` (random weights give meaningless estimates, flagged in
+    ``warnings`` and ``reliable=False``); ``profile``.
     """
     return _se3et.register(_cloud(ref), _cloud(src), method, _options(options))
 
@@ -157,6 +159,12 @@ def evaluate(
     return [json.loads(_se3et.evaluate_pair(root, json.dumps(p), name, encoded)) for p in pairs]
 
 
+def models() -> List[Dict[str, Any]]:
+    """The shipped models, the default first: ``[{"name", "summary", "default"}]``; pass a name
+    as ``Model(model=name)`` or the option ``model=name``."""
+    return json.loads(_se3et.shipped_models())
+
+
 def rre_rte(estimate: np.ndarray, gt: np.ndarray) -> "tuple[float, float]":
     """Relative rotation error (degrees) and translation error (metres) of a 4x4 estimate."""
     estimate, gt = np.asarray(estimate, dtype=np.float64), np.asarray(gt, dtype=np.float64)
@@ -165,22 +173,25 @@ def rre_rte(estimate: np.ndarray, gt: np.ndarray) -> "tuple[float, float]":
 
 
 class Model:
-    """The SE3ET network, loaded once: ``Model()`` is the shipped model (``models/se3et-i2-synth``,
-    embedded), ``Model(config, weights)`` another one, ``Model(weights=...)`` other weights for
-    the shipped config, ``Model(config, random_init=True, seed=1)`` random weights (estimates are
-    meaningless, and each result says so in ``warnings``)."""
+    """The SE3ET network, loaded once: ``Model()`` is the default shipped model
+    (``models/se3et-i2-adapt3dm``, embedded), ``Model(model="se3et-i2-synth")`` another shipped one
+    (``models()`` lists them), ``Model(config, weights)`` a model from files, ``Model(weights=...)``
+    other weights for the shipped model's config, ``Model(config, random_init=True, seed=1)``
+    random weights (estimates are meaningless, and each result says so in ``warnings``)."""
 
     def __init__(
         self,
         config: Optional[Union[str, "os.PathLike[str]"]] = None,
         weights: Optional[Union[str, "os.PathLike[str]"]] = None,
         *,
+        model: Optional[str] = None,
         random_init: bool = False,
         seed: int = 0,
     ) -> None:
         self._model = _se3et.Model(
             None if config is None else os.fspath(config),
             None if weights is None else os.fspath(weights),
+            model=model,
             random_init=random_init,
             seed=seed,
         )

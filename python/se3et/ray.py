@@ -1,8 +1,8 @@
 """Registration of a table of pairs on a Ray cluster (``pip install ./python[ray]``).
 
 Each of ``num_workers`` Ray actors loads the method once (the network's weights when
-``method="se3et"`` or ``"auto"``: the shipped model unless ``config``/``weights`` name another)
-and registers the pairs it is handed; a pair gets the seed ``se3et eval``
+``method="se3et"`` or ``"auto"``: the default shipped model unless ``model``/``config``/``weights``
+name another) and registers the pairs it is handed; a pair gets the seed ``se3et eval``
 and ``se3et.evaluate`` give it, so the records equal the sequential run's. A pair that fails
 (missing fragment, too few points, ...) comes back as a record with ``error`` and
 ``error_type`` set; the other pairs are unaffected, and a worker that dies is reported per pair
@@ -40,10 +40,12 @@ class PairWorker:
         self.options = dict(options)
         self.model: Optional[se3et.Model] = None
         if method in ("se3et", "auto"):
-            # The network once per actor (the shipped one unless config/weights name another).
+            # The network once per actor (the default shipped one unless model/config/weights
+            # name another).
             self.model = se3et.Model(
                 self.options.pop("config", None),
                 self.options.pop("weights", None),
+                model=self.options.pop("model", None),
                 random_init=bool(self.options.pop("random_init", False)),
                 seed=int(self.options.get("seed", 0)),
             )

@@ -235,6 +235,22 @@ fn set_num_threads(n: usize) -> PyResult<()> {
     Ok(())
 }
 
+/// The shipped models as JSON: `[{"name", "summary", "default"}]`, the default first.
+#[pyfunction]
+fn shipped_models() -> String {
+    let models: Vec<serde_json::Value> = se3et::models::SHIPPED_MODELS
+        .iter()
+        .map(|m| {
+            serde_json::json!({
+                "name": m.name,
+                "summary": m.summary.split_whitespace().collect::<Vec<_>>().join(" "),
+                "default": m.name == se3et::models::DEFAULT_MODEL,
+            })
+        })
+        .collect();
+    serde_json::Value::Array(models).to_string()
+}
+
 /// The number of threads computations run on.
 #[pyfunction]
 fn get_num_threads() -> usize {
@@ -319,7 +335,8 @@ fn unknown_keys(json: &serde_json::Value, template: &serde_json::Value) -> Vec<S
 }
 
 /// The option keys of the network (methods "se3et" and "auto").
-const NETWORK_KEYS: [&str; 6] = [
+const NETWORK_KEYS: [&str; 7] = [
+    "model",
     "config",
     "weights",
     "random_init",
@@ -333,6 +350,10 @@ fn network_options(
     object: &serde_json::Map<String, serde_json::Value>,
 ) -> anyhow::Result<NetworkOptions> {
     let options = NetworkOptions {
+        model: object
+            .get("model")
+            .and_then(|v| v.as_str())
+            .map(String::from),
         config_path: object
             .get("config")
             .and_then(|v| v.as_str())
@@ -480,10 +501,12 @@ impl MethodOptions {
     }
 }
 
-/// [`NetworkOptions::validate`] as a `ConfigError`, before anything is loaded.
+/// [`NetworkOptions::validate`] and the shipped model's name as a `ConfigError`, before anything
+/// is loaded.
 fn check_weights(options: &NetworkOptions) -> anyhow::Result<()> {
     options
         .validate()
+        .and_then(|()| se3et::models::shipped_model(options.model.as_deref()).map(|_| ()))
         .map_err(|error| BindingError::config(error.to_string()))
 }
 
@@ -924,19 +947,22 @@ impl Model {
 
 #[pymethods]
 impl Model {
-    /// Loads the shipped model, or the model of `config` (TOML) with `weights` (safetensors), or
-    /// random weights seeded by `seed` when `random_init` (the estimates are then meaningless, and
-    /// every result says so); `weights` alone go with the shipped config.
+    /// Loads the shipped model `model` (the default one when `None`), or the model of `config`
+    /// (TOML) with `weights` (safetensors), or random weights seeded by `seed` when `random_init`
+    /// (the estimates are then meaningless, and every result says so); `weights` alone go with
+    /// the shipped model's config.
     #[new]
-    #[pyo3(signature = (config = None, weights = None, *, random_init = false, seed = 0))]
+    #[pyo3(signature = (config = None, weights = None, *, model = None, random_init = false, seed = 0))]
     fn new(
         py: Python<'_>,
         config: Option<PathBuf>,
         weights: Option<PathBuf>,
+        model: Option<String>,
         random_init: bool,
         seed: u64,
     ) -> PyResult<Self> {
         let options = NetworkOptions {
+            model,
             config_path: config,
             weights_path: weights,
             random_init,
@@ -1056,5 +1082,6 @@ fn _se3et(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(evaluate_pair, m)?)?;
     m.add_function(wrap_pyfunction!(set_num_threads, m)?)?;
     m.add_function(wrap_pyfunction!(get_num_threads, m)?)?;
+    m.add_function(wrap_pyfunction!(shipped_models, m)?)?;
     Ok(())
 }

@@ -58,6 +58,25 @@ def test_the_shipped_model_registers_the_demo_pair_with_no_option(demo):
     np.testing.assert_array_equal(once.ref_from_src, result.ref_from_src)
 
 
+def test_models_lists_the_shipped_models_and_each_loads_by_name(demo):
+    ref, src, gt = demo
+    models = se3et.models()
+    assert [m["name"] for m in models] == ["se3et-i2-adapt3dm", "se3et-i2-synth"]
+    assert [m["default"] for m in models] == [True, False]
+    synth = se3et.Model(model="se3et-i2-synth")
+    result = synth.register(ref, src)
+    rre, rte = se3et.rre_rte(result.ref_from_src, gt)
+    assert rre < 15.0 and rte < 0.3, (rre, rte)
+    once = se3et.register(ref, src, method="se3et", model="se3et-i2-synth")
+    np.testing.assert_array_equal(once.ref_from_src, result.ref_from_src)
+    default = se3et.register(ref, src, method="se3et")
+    assert not np.array_equal(default.ref_from_src, result.ref_from_src), "the two models are one"
+    with pytest.raises(se3et.ConfigError, match="se3et-i2-synth"):
+        se3et.Model(model="nope")
+    with pytest.raises(se3et.ConfigError, match="not both"):
+        se3et.Model(TINY_CONFIG, model="se3et-i2-synth", random_init=True)
+
+
 def test_auto_is_the_default_and_lists_every_hypothesis_with_its_score(demo):
     ref, src, gt = demo
     result = se3et.register(ref, src)

@@ -24,6 +24,7 @@ impl AutoTeacher {
     /// A bad config or weights file.
     pub fn load(model_config: &Path, weights: &Path, config: AutoConfig) -> anyhow::Result<Self> {
         let options = NetworkOptions {
+            model: None,
             config_path: Some(model_config.to_path_buf()),
             weights_path: Some(weights.to_path_buf()),
             random_init: false,
@@ -69,27 +70,37 @@ pub fn auto_teacher(
     }
 }
 
-/// The starting model of a run: `weights` (with `model_config`, or the shipped config when
-/// `None`), or the shipped model; what is not a file already is written into `dir/init/`
+/// The starting model of a run: `weights` (with `model_config`, or the config of the shipped
+/// model `shipped` when `None`), or that shipped model ([`crate::models::DEFAULT_MODEL`] when
+/// `None`); what is not a file already is written into `dir/init/`
 /// ([`se3et_train::adapt::INIT_DIR`]).
 ///
 /// # Errors
-/// When the files cannot be written or resolved.
+/// When the files cannot be written or resolved, an unknown model name, or a name with a config.
 pub fn initial_model(
     dir: &Path,
+    shipped: Option<&str>,
     model_config: Option<&Path>,
     weights: Option<&Path>,
 ) -> anyhow::Result<(PathBuf, PathBuf)> {
     let init = dir.join(se3et_train::adapt::INIT_DIR);
+    if let (Some(name), Some(config)) = (shipped, model_config) {
+        anyhow::bail!(
+            "give either a shipped model (--model {name}) or a model config (--init-model {}), \
+             not both",
+            config.display()
+        );
+    }
+    let model = crate::models::shipped_model(shipped)?;
     match (model_config, weights) {
-        (None, None) => crate::network::write_shipped_model(&init),
+        (None, None) => model.write(&init),
         (Some(config), Some(weights)) => {
             Ok((std::path::absolute(config)?, std::path::absolute(weights)?))
         }
         (None, Some(weights)) => {
             std::fs::create_dir_all(&init)?;
             let config = init.join("model.toml");
-            std::fs::write(&config, crate::network::shipped_config()?.to_toml_string()?)?;
+            std::fs::write(&config, model.config()?.to_toml_string()?)?;
             Ok((config, std::path::absolute(weights)?))
         }
         (Some(_), None) => anyhow::bail!("a model config needs its weights (--init-weights)"),

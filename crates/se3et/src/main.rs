@@ -39,6 +39,8 @@ enum Command {
     Train(commands::train::Args),
     /// Self-train the network on a folder of unlabeled scans, `auto` as the teacher, or resume.
     Adapt(commands::adapt::Args),
+    /// List the shipped models, one line each (`--model NAME` picks one).
+    Models(commands::models::Args),
 }
 
 fn main() -> std::process::ExitCode {
@@ -67,6 +69,7 @@ fn main() -> std::process::ExitCode {
         Command::Equivariance(args) => commands::equivariance::run(args),
         Command::Train(args) => commands::train::run(args),
         Command::Adapt(args) => commands::adapt::run(args),
+        Command::Models(args) => commands::models::run(args),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

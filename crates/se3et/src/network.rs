@@ -2,7 +2,7 @@
 //! shipped one) and registers two clouds with it, returning the same [`RegistrationResult`] as
 //! the classical pipeline.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::Context;
@@ -18,57 +18,22 @@ use se3et_registration::pipeline::{CorrespondencePoints, RegistrationResult, Vox
 use se3et_registration::plausibility::{PlausibilityConfig, check_plausibility};
 use se3et_registration::scale::{AutoVoxelConfig, measure_cloud};
 
+use crate::models::{DEFAULT_MODEL, shipped_model};
 use crate::{InputScale, PoseChoice};
-
-/// The model shipped with se3et, embedded in the binary (`models/se3et-i2-synth/`: its config
-/// with the calibrated neighbour limits, its weights with the official keys, and its model card
-/// `MODEL_CARD.md`), so that it needs no file at run time, also after `cargo install`.
-pub const SHIPPED_MODEL: &str = "se3et-i2-synth";
-const SHIPPED_CONFIG_TOML: &str = include_str!("../../../models/se3et-i2-synth/model.toml");
-const SHIPPED_WEIGHTS: &[u8] = include_bytes!("../../../models/se3et-i2-synth/model.safetensors");
-
-/// The shipped model's config ([`SHIPPED_MODEL`]).
-///
-/// # Errors
-/// A malformed embedded config (a test parses it, so a tested build has none).
-pub fn shipped_config() -> anyhow::Result<Se3etConfig> {
-    Ok(Se3etConfig::from_toml_str(
-        SHIPPED_CONFIG_TOML,
-        &shipped_source("model.toml"),
-    )?)
-}
-
-/// Writes the shipped model's config and weights into `dir` as `model.toml` and
-/// `model.safetensors` (the starting point of a fine-tuning or adaptation run) and returns their
-/// paths.
-///
-/// # Errors
-/// When `dir` cannot be created or written.
-pub fn write_shipped_model(dir: &Path) -> anyhow::Result<(PathBuf, PathBuf)> {
-    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    let (config, weights) = (dir.join("model.toml"), dir.join("model.safetensors"));
-    std::fs::write(&config, SHIPPED_CONFIG_TOML)
-        .with_context(|| format!("writing {}", config.display()))?;
-    std::fs::write(&weights, SHIPPED_WEIGHTS)
-        .with_context(|| format!("writing {}", weights.display()))?;
-    Ok((config, weights))
-}
-
-/// How the shipped model's files are named in errors.
-fn shipped_source(file: &str) -> PathBuf {
-    Path::new("<shipped>").join(SHIPPED_MODEL).join(file)
-}
 
 /// How [`register_se3et`] obtains and runs the model.
 ///
 /// With neither `config_path` nor `weights_path` nor `random_init` it runs the shipped model
-/// ([`SHIPPED_MODEL`]); `weights_path` alone gives those weights with the shipped config.
+/// `model` ([`DEFAULT_MODEL`] when `None`); `weights_path` alone gives those weights with that
+/// model's config.
 #[derive(Debug, Clone, PartialEq)]
 pub struct NetworkOptions {
+    /// The shipped model by name ([`crate::models::SHIPPED_MODELS`]); `None`: [`DEFAULT_MODEL`].
+    pub model: Option<String>,
     /// The model config (TOML, `configs/*.toml`); `None`: the shipped model's.
     pub config_path: Option<PathBuf>,
     /// Safetensors weights with the official keys; required with `config_path` unless
-    /// `random_init`; `None` without `config_path`: the shipped weights.
+    /// `random_init`; `None` without `config_path`: the shipped model's weights.
     pub weights_path: Option<PathBuf>,
     /// Use randomly initialised weights (for timing and smoke tests; the estimate is meaningless).
     pub random_init: bool,
@@ -135,12 +100,14 @@ fn scaled(points: &[[f32; 3]], factor: f64) -> Vec<[f32; 3]> {
 /// no file is named, or random weights (seeded) when `random_init` is set, with a warning.
 ///
 /// # Errors
-/// A bad config or weights file, both weights and `random_init`, or a config without weights.
+/// A bad config or weights file, an unknown model name, both weights and `random_init`, both a
+/// model name and a config, or a config without weights.
 pub fn load_model(options: &NetworkOptions, device: &Device) -> anyhow::Result<Se3et> {
     options.validate()?;
+    let shipped = shipped_model(options.model.as_deref())?;
     let config = match &options.config_path {
         Some(path) => Se3etConfig::from_file(path)?,
-        None => shipped_config()?,
+        None => shipped.config()?,
     };
     match (&options.weights_path, options.random_init) {
         (Some(path), _) => Se3et::load(&config, path, device)
@@ -155,9 +122,9 @@ pub fn load_model(options: &NetworkOptions, device: &Device) -> anyhow::Result<S
         }
         (None, false) => Ok(Se3et::load_bytes(
             &config,
-            SHIPPED_WEIGHTS.to_vec(),
+            shipped.weights().to_vec(),
             "",
-            &shipped_source("model.safetensors"),
+            &shipped.source("model.safetensors"),
             device,
         )?),
     }
@@ -167,9 +134,16 @@ impl NetworkOptions {
     /// Checks that the options name one model, before anything is loaded.
     ///
     /// # Errors
-    /// Both weights and `random_init`, or a config without weights (the shipped weights belong
-    /// to the shipped config only).
+    /// Both weights and `random_init`, a config without weights (the shipped weights belong to
+    /// their shipped config only), or both a model name and a config.
     pub fn validate(&self) -> anyhow::Result<()> {
+        if let (Some(name), Some(config)) = (&self.model, &self.config_path) {
+            anyhow::bail!(
+                "give either a shipped model (--model {name}, model=) or a model config \
+                 (--config {}, config=), not both",
+                config.display()
+            );
+        }
         match (&self.config_path, &self.weights_path, self.random_init) {
             (_, Some(_), true) => anyhow::bail!(
                 "give either weights (--weights, weights=) or random initialisation \
@@ -178,7 +152,7 @@ impl NetworkOptions {
             (Some(config), None, false) => anyhow::bail!(
                 "the model config {} needs weights (--weights FILE, weights=PATH) or random \
                  initialisation for smoke tests; leave out both for the shipped model \
-                 {SHIPPED_MODEL}",
+                 {DEFAULT_MODEL}",
                 config.display()
             ),
             _ => Ok(()),
@@ -620,6 +594,7 @@ mod tests {
 
     fn tiny_options() -> NetworkOptions {
         NetworkOptions {
+            model: None,
             config_path: Some(
                 std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/tiny.toml"),
             ),
@@ -738,14 +713,33 @@ mod tests {
         let device = se3et_model::default_device();
         let model = load_model(&shipped, &device).unwrap();
         let on_disk = Se3etConfig::from_file(
-            &Path::new(env!("CARGO_MANIFEST_DIR"))
+            &std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
                 .join("../../models")
-                .join(SHIPPED_MODEL)
+                .join(DEFAULT_MODEL)
                 .join("model.toml"),
         )
         .unwrap();
         assert_eq!(model.config(), &on_disk);
-        assert_eq!(model.config(), &shipped_config().unwrap());
+        let by_name = NetworkOptions {
+            model: Some("se3et-i2-synth".into()),
+            ..shipped.clone()
+        };
+        let synth = load_model(&by_name, &device).unwrap();
+        assert_eq!(
+            synth.config(),
+            &shipped_model(Some("se3et-i2-synth"))
+                .unwrap()
+                .config()
+                .unwrap()
+        );
+        let message = NetworkOptions {
+            model: Some("se3et-i2-synth".into()),
+            ..tiny_options()
+        }
+        .validate()
+        .unwrap_err()
+        .to_string();
+        assert!(message.contains("not both"), "{message}");
         let message = NetworkOptions {
             random_init: false,
             ..tiny_options()

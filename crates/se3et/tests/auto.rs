@@ -16,6 +16,7 @@ use common::{demo, se3et};
 
 fn shipped() -> NetworkOptions {
     NetworkOptions {
+        model: None,
         config_path: None,
         weights_path: None,
         random_init: false,

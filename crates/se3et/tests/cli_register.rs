@@ -85,7 +85,7 @@ fn register_reports_incomplete_network_options_missing_files_and_bad_ground_trut
     let (ok, _, stderr) = register_demo_se3et(&["--config", config.to_str().unwrap()]);
     let expected = if cfg!(feature = "network") {
         "needs weights (--weights FILE, weights=PATH) or random initialisation for smoke tests; \
-         leave out both for the shipped model se3et-i2-synth"
+         leave out both for the shipped model se3et-i2-adapt3dm"
     } else {
         "no network"
     };
@@ -118,34 +118,68 @@ fn register_reports_incomplete_network_options_missing_files_and_bad_ground_trut
     assert!(!ok && stderr.contains("expected 16 numbers"), "{stderr}");
 }
 
-/// The acceptance test of the shipped model: `--method se3et` and nothing else registers the
-/// demo pair as given (the benchmark's success: RRE < 15°, RTE < 0.3 m). Its model card
-/// (`models/se3et-i2-synth/MODEL_CARD.md`) has its results on all the real pairs.
+/// The acceptance test of the shipped models: `--method se3et` and nothing else (the default
+/// model), or `--model NAME` (each other one), registers the demo pair as given (the benchmark's
+/// success: RRE < 15°, RTE < 0.3 m). Their model cards (`models/<name>/MODEL_CARD.md`) have their
+/// results on the real benchmark.
 #[cfg(feature = "network")]
 #[test]
-fn the_shipped_model_registers_the_demo_pair_with_no_model_flag() {
+fn every_shipped_model_registers_the_demo_pair_and_the_default_needs_no_model_flag() {
     let dir = tempfile::tempdir().unwrap();
     let json = dir.path().join("result.json");
-    let (ok, stdout, stderr) = register_demo_se3et(&[
-        "--gt",
-        demo("ref_from_src.txt").to_str().unwrap(),
-        "--json",
-        json.to_str().unwrap(),
-    ]);
+    let gt = demo("ref_from_src.txt");
+    for model in [None, Some("se3et-i2-synth")] {
+        let mut args = vec![
+            "--gt",
+            gt.to_str().unwrap(),
+            "--json",
+            json.to_str().unwrap(),
+        ];
+        if let Some(name) = model {
+            args.extend(["--model", name]);
+        }
+        let (ok, stdout, stderr) = register_demo_se3et(&args);
+        assert!(ok, "{model:?}: {stderr}");
+        let value: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+        assert_eq!(value["method"], "se3et");
+        let (rre, rte) = (
+            value["rre_deg"].as_f64().unwrap(),
+            value["rte_m"].as_f64().unwrap(),
+        );
+        assert!(
+            rre < 15.0 && rte < 0.3,
+            "{model:?}: RRE {rre} deg, RTE {rte} m\n{stdout}"
+        );
+        let warnings = value["warnings"].to_string();
+        assert!(!warnings.contains("random"), "{warnings}");
+    }
+}
+
+/// `se3et models` lists every shipped model, the default marked; an unknown `--model` names
+/// the shipped ones, and `--model` with `--config` is refused before anything runs.
+#[cfg(feature = "network")]
+#[test]
+fn models_lists_the_shipped_models_and_a_bad_model_name_says_which_exist() {
+    let (ok, stdout, stderr) = se3et(&["models"]);
     assert!(ok, "{stderr}");
-    let value: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
-    assert_eq!(value["method"], "se3et");
-    let (rre, rte) = (
-        value["rre_deg"].as_f64().unwrap(),
-        value["rte_m"].as_f64().unwrap(),
-    );
+    let lines: Vec<&str> = stdout.lines().filter(|l| l.starts_with("se3et-")).collect();
+    assert_eq!(lines.len(), 2, "{stdout}");
+    assert!(lines[0].starts_with("se3et-i2-adapt3dm ") && lines[0].ends_with("(default)"));
+    assert!(lines[1].starts_with("se3et-i2-synth ") && !lines[1].contains("(default)"));
+    let (ok, _, stderr) = register_demo_se3et(&["--model", "nope"]);
     assert!(
-        rre < 15.0 && rte < 0.3,
-        "RRE {rre} deg, RTE {rte} m\n{stdout}"
+        !ok && stderr.contains("\"nope\"") && stderr.contains("se3et-i2-synth"),
+        "{stderr}"
     );
-    let warnings = value["warnings"].to_string();
-    assert!(!warnings.contains("random"), "{warnings}");
+    let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/tiny.toml");
+    let (ok, _, stderr) = register_demo_se3et(&[
+        "--model",
+        "se3et-i2-synth",
+        "--config",
+        config.to_str().unwrap(),
+    ]);
+    assert!(!ok && stderr.contains("cannot be used with"), "{stderr}");
 }
 
 /// A benchmark in `dir`: the demo pair as fragments 0 and 6 of `demo-scene`, and a pairs CSV

@@ -30,7 +30,11 @@ pub struct Args {
     /// Pair scans at most this many apart in name order (overrides `max_gap`; default every pair).
     #[arg(long, conflicts_with = "resume")]
     pub max_gap: Option<usize>,
-    /// Start from these official-key weights (default: the shipped model).
+    /// Start from this shipped model (`se3et models` lists them; default: se3et-i2-adapt3dm);
+    /// with --init-weights, its config with those weights.
+    #[arg(long, value_name = "NAME", conflicts_with_all = ["resume", "init_model"])]
+    pub model: Option<String>,
+    /// Start from these official-key weights (default: the shipped model's).
     #[arg(long, conflicts_with = "resume")]
     pub init_weights: Option<PathBuf>,
     /// The model config of `--init-weights` (default: the shipped model's).
@@ -189,6 +193,7 @@ mod imp {
         se3et_train::adapt::scans::find_scenes(scans)?;
         let (init_model, init_weights) = initial_model(
             out,
+            args.model.as_deref(),
             args.init_model.as_deref(),
             args.init_weights.as_deref(),
         )?;

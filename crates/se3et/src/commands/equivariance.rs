@@ -13,6 +13,9 @@ use std::path::PathBuf;
 /// Arguments of `se3et equivariance`.
 #[derive(clap::Args)]
 pub struct Args {
+    /// The shipped model to test (`se3et models` lists them); default: se3et-i2-adapt3dm.
+    #[arg(long, value_name = "NAME", conflicts_with = "config")]
+    pub model: Option<String>,
     /// Model configuration (TOML, e.g. configs/tiny.toml); default: the shipped model's.
     #[arg(long)]
     pub config: Option<PathBuf>,
@@ -192,6 +195,7 @@ mod imp {
     pub(super) fn run(args: Args) -> anyhow::Result<()> {
         let device = se3et::model::default_device();
         let options = NetworkOptions {
+            model: args.model.clone(),
             config_path: args.config.clone(),
             weights_path: args.weights.clone(),
             random_init: args.random_init,
@@ -261,7 +265,10 @@ mod imp {
         let max_inv = fold(&|s| s.invariant_rel_error);
         let report = Report {
             config: args.config.as_ref().map_or_else(
-                || format!("shipped {}", se3et::network::SHIPPED_MODEL),
+                || {
+                    let name = args.model.as_deref();
+                    format!("shipped {}", name.unwrap_or(se3et::models::DEFAULT_MODEL))
+                },
                 |path| path.display().to_string(),
             ),
             random_init: args.random_init,

@@ -7,6 +7,7 @@ pub mod equivariance;
 pub mod eval;
 pub mod eval_table;
 pub mod info;
+pub mod models;
 pub mod register;
 pub mod report;
 pub mod synth;

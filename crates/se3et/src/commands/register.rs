@@ -46,6 +46,10 @@ pub struct MethodArgs {
     /// Skip the ICP refinement of the FPFH pipeline (RANSAC estimate only).
     #[arg(long)]
     pub no_icp: bool,
+    /// (--method se3et, auto) the shipped model to run (`se3et models` lists them); default:
+    /// se3et-i2-adapt3dm. With --weights, its config with those weights.
+    #[arg(long, value_name = "NAME", conflicts_with = "config")]
+    pub model: Option<String>,
     /// (--method se3et) model configuration file (TOML), with --weights or --random-init;
     /// default: the shipped model's.
     #[arg(long)]
@@ -202,6 +206,7 @@ impl MethodArgs {
     #[cfg(feature = "network")]
     fn network_options(&self, seed: u64) -> se3et::network::NetworkOptions {
         se3et::network::NetworkOptions {
+            model: self.model.clone(),
             config_path: self.config.clone(),
             weights_path: self.weights.clone(),
             random_init: self.random_init,
