@@ -1,7 +1,7 @@
 //! `se3et adapt` end to end on the demo pair (in the repository, so it always runs): one round
 //! of 2 steps writes the round's files; `--stop-at 1` then `--resume` gives the weights of an
-//! uninterrupted run; `--gt` adds its report and leaves the weights unchanged; bad input is
-//! refused with a message.
+//! uninterrupted run; `--gt` adds its report and leaves the weights unchanged; a CSV of candidate
+//! pairs stands for a scan folder; bad input is refused with a message.
 #![cfg(feature = "network")]
 
 mod common;
@@ -144,4 +144,38 @@ fn adapt_writes_its_rounds_resumes_exactly_and_gt_does_not_touch_training() {
     );
     let (ok, _, stderr) = se3et(&["adapt", "--resume", run_dir("nothing").to_str().unwrap()]);
     assert!(!ok && stderr.contains("adapt.toml"), "{stderr}");
+
+    // A CSV of candidate pairs instead of a folder: its pairs as listed, --max-gap refused.
+    let csv = dir.path().join("pairs.csv");
+    std::fs::write(
+        &csv,
+        "scene,ref,src\nmine,scans/demo/cloud_bin_1.npy,scans/demo/cloud_bin_0.npy\n",
+    )
+    .unwrap();
+    let csv = csv.to_str().unwrap();
+    let listed = run_dir("listed");
+    let listed_str = listed.to_str().unwrap();
+    let (ok, _, stderr) = se3et(&["adapt", csv, "--out", listed_str, "--max-gap", "1"]);
+    assert!(!ok && stderr.contains("lists its pairs itself"), "{stderr}");
+    adapt(&[
+        csv,
+        "--out",
+        listed_str,
+        "--config",
+        config,
+        "--stop-at",
+        "0",
+    ]);
+    let candidates: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(listed.join("candidates.json")).unwrap())
+            .unwrap();
+    let candidates = candidates.as_array().unwrap();
+    assert_eq!(candidates.len(), 1);
+    assert_eq!(candidates[0]["scene"], "mine");
+    assert!(
+        candidates[0]["ref_path"]
+            .as_str()
+            .unwrap()
+            .ends_with("cloud_bin_1.npy")
+    );
 }

@@ -8,7 +8,8 @@ use std::path::PathBuf;
 #[derive(Debug, clap::Args)]
 pub struct Args {
     /// Folder of scans: each subfolder one scene or sequence (pairs only within a folder), scans
-    /// in name order (PLY, PCD, NPY, XYZ, KITTI .bin, 3DMatch .pth).
+    /// in name order (PLY, PCD, NPY, XYZ, KITTI .bin, 3DMatch .pth); or a CSV of the candidate
+    /// pairs (`scene,ref,src`, paths relative to the CSV; --max-gap does not apply).
     #[arg(required_unless_present = "resume", conflicts_with = "resume")]
     pub scans: Option<PathBuf>,
     /// Run directory of a fresh run (must be empty or absent).
@@ -181,6 +182,11 @@ mod imp {
             config.steps_per_round = steps;
         }
         if args.max_gap.is_some() {
+            anyhow::ensure!(
+                !se3et_train::adapt::scans::is_csv(scans),
+                "--max-gap thins the pairs of a scan folder; {} lists its pairs itself",
+                scans.display()
+            );
             config.max_gap = args.max_gap;
         }
         if std::fs::read_dir(out).is_ok_and(|mut d| d.next().is_some()) {
@@ -189,8 +195,8 @@ mod imp {
                 out.display()
             );
         }
-        // The scan folder is checked before the starting model is written.
-        se3et_train::adapt::scans::find_scenes(scans)?;
+        // The scans are checked before the starting model is written.
+        se3et_train::adapt::scans::candidates(scans, config.max_gap)?;
         let (init_model, init_weights) = initial_model(
             out,
             args.model.as_deref(),

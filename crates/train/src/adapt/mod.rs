@@ -145,7 +145,7 @@ impl AdaptConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct AdaptRun {
-    /// The scan folder (absolute).
+    /// The scan folder, or the CSV of candidate pairs (absolute).
     pub scans: PathBuf,
     /// The starting model's config (`model.toml`, absolute).
     pub init_model: PathBuf,
@@ -334,8 +334,7 @@ impl Adapter {
                 dir: run_dir.to_path_buf(),
             });
         }
-        let scenes = scans::find_scenes(&run.scans)?;
-        let candidates = scans::candidate_pairs(&scenes, run.config.max_gap);
+        let candidates = scans::candidates(&run.scans, run.config.max_gap)?;
         std::fs::create_dir_all(run_dir).map_err(io_error(run_dir))?;
         write_json(&run_dir.join(CANDIDATES_FILE), &candidates)?;
         let text = toml::to_string(&run)
