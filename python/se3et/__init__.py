@@ -50,6 +50,7 @@ __all__ = [
     "models",
     "read_cloud",
     "read_pairs",
+    "refine",
     "register",
     "rre_rte",
     "set_num_threads",
@@ -81,8 +82,46 @@ def _options(options: Dict[str, Any]) -> str:
         raise ConfigError(f"options must be JSON values (numbers, strings, booleans, dicts): {error}") from None
 
 
-def register(ref: CloudLike, src: CloudLike, method: str = "auto", **options: Any) -> RegistrationResult:
+def _pair(ref: Optional[CloudLike], src: Optional[CloudLike], source: Optional[CloudLike], target: Optional[CloudLike]) -> "tuple[CloudLike, CloudLike]":
+    """The (ref, src) clouds from se3et's names or Open3D's (``target`` is ref, ``source`` is src)."""
+    if source is not None or target is not None:
+        if ref is not None or src is not None:
+            raise TypeError("give the clouds as ref/src or as target/source (Open3D's names), not both")
+        if source is None or target is None:
+            raise TypeError("source= and target= go together: source is moved onto target")
+        return target, source
+    if ref is None or src is None:
+        raise TypeError("two clouds are needed: register(ref, src) or register(source=..., target=...)")
+    return ref, src
+
+
+def _guess(init: Any) -> Any:
+    return None if init is None else np.asarray(init, dtype=np.float64)
+
+
+def register(
+    ref: Optional[CloudLike] = None,
+    src: Optional[CloudLike] = None,
+    method: str = "auto",
+    *,
+    source: Optional[CloudLike] = None,
+    target: Optional[CloudLike] = None,
+    init: Any = None,
+    **options: Any,
+) -> RegistrationResult:
     """Registers ``src`` onto ``ref``; the result's ``ref_from_src`` maps src points into the ref frame.
+
+    **Argument order.** Positionally it is ``register(ref, src)``: the *reference* (Open3D's
+    target) first. Open3D's ``registration_*`` functions take ``(source, target)``, the other
+    way round; a positional call copied from Open3D returns the inverse transform. The keywords
+    ``source=`` / ``target=`` take Open3D's names (``source`` is moved onto ``target``; the
+    result maps source into target), so ``register(source=a, target=b)`` means what it does in
+    Open3D.
+
+    ``init``: a 4x4 guess of ``ref_from_src`` (Open3D's ``init``), for every method. It is
+    refined by ICP and verified on the clouds like every other hypothesis; it is returned only
+    when it verifies better than the method's answer (``result.hypotheses`` lists both), so a
+    wrong guess does not spoil a right answer. ``refine`` runs ICP from a guess alone.
 
     ``method="auto"`` (default): both methods on the pair (the network loaded for this call;
     use ``Model`` and ``evaluate(model=...)`` for many pairs), every hypothesis of either and of a
@@ -102,7 +141,30 @@ def register(ref: CloudLike, src: CloudLike, method: str = "auto", **options: An
     ``random_init=True`` with ``seed`` (random weights give meaningless estimates, flagged in
     ``warnings`` and ``reliable=False``); ``profile``.
     """
-    return _se3et.register(_cloud(ref), _cloud(src), method, _options(options))
+    ref, src = _pair(ref, src, source, target)
+    return _se3et.register(_cloud(ref), _cloud(src), method, _options(options), _guess(init))
+
+
+def refine(
+    ref: Optional[CloudLike] = None,
+    src: Optional[CloudLike] = None,
+    init: Any = None,
+    *,
+    source: Optional[CloudLike] = None,
+    target: Optional[CloudLike] = None,
+    **options: Any,
+) -> RegistrationResult:
+    """Refines ``init``, a 4x4 guess of ``ref_from_src`` (identity when omitted), by
+    point-to-plane ICP alone: Open3D's ``registration_icp``, with both clouds voxelised (the
+    voxel chosen from the clouds unless ``voxel_size`` gives metres) and normals estimated, ICP
+    at 1.5 then 0.4 voxels, and the plausibility checks behind ``reliable``. ICP converges to the
+    nearest fit: the answer is as good as the guess. ``source=`` / ``target=`` as in
+    ``register``; ``options`` are fields of the Rust ``RefineConfig`` (``voxel_size``,
+    ``icp_distance_factors``, ``icp_max_iterations``, ...). The result's ``method`` is ``"icp"``.
+    """
+    ref, src = _pair(ref, src, source, target)
+    guess = np.eye(4) if init is None else init
+    return _se3et.refine(_cloud(ref), _cloud(src), _guess(guess), _options(options))
 
 
 def read_cloud(path: Union[str, "os.PathLike[str]"]) -> np.ndarray:
@@ -201,11 +263,23 @@ class Model:
         """Whether the weights are random."""
         return self._model.random_init
 
-    def register(self, ref: CloudLike, src: CloudLike, method: str = "se3et", **options: Any) -> RegistrationResult:
+    def register(
+        self,
+        ref: Optional[CloudLike] = None,
+        src: Optional[CloudLike] = None,
+        method: str = "se3et",
+        *,
+        source: Optional[CloudLike] = None,
+        target: Optional[CloudLike] = None,
+        init: Any = None,
+        **options: Any,
+    ) -> RegistrationResult:
         """Registers ``src`` onto ``ref`` with this model: ``method="se3et"`` (as
         ``register(..., method="se3et")``) or ``"auto"`` (as ``register(..., method="auto")``
-        with this network; ``options`` are auto's)."""
-        return self._model.register(_cloud(ref), _cloud(src), method, _options(options))
+        with this network; ``options`` are auto's). ``source=``/``target=`` and ``init`` as in
+        ``register``."""
+        ref, src = _pair(ref, src, source, target)
+        return self._model.register(_cloud(ref), _cloud(src), method, _options(options), _guess(init))
 
     def features(self, cloud: CloudLike) -> Dict[str, np.ndarray]:
         """The backbone features of one cloud, voxelised at the model's input voxel size:

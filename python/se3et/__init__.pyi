@@ -23,7 +23,25 @@ __version__: str
 PathLike = Union[str, "os.PathLike[str]"]
 CloudLike = Union[npt.ArrayLike, PathLike, Any]
 
-def register(ref: CloudLike, src: CloudLike, method: str = "auto", **options: Any) -> RegistrationResult: ...
+def register(
+    ref: Optional[CloudLike] = None,
+    src: Optional[CloudLike] = None,
+    method: str = "auto",
+    *,
+    source: Optional[CloudLike] = None,
+    target: Optional[CloudLike] = None,
+    init: Optional[npt.ArrayLike] = None,
+    **options: Any,
+) -> RegistrationResult: ...
+def refine(
+    ref: Optional[CloudLike] = None,
+    src: Optional[CloudLike] = None,
+    init: Optional[npt.ArrayLike] = None,
+    *,
+    source: Optional[CloudLike] = None,
+    target: Optional[CloudLike] = None,
+    **options: Any,
+) -> RegistrationResult: ...
 def read_cloud(path: PathLike) -> npt.NDArray[np.float32]: ...
 def write_cloud(path: PathLike, points: CloudLike) -> None: ...
 def voxel_downsample(points: CloudLike, voxel_size: float, mode: str = "nearest") -> npt.NDArray[np.float32]: ...
@@ -44,5 +62,15 @@ class Model:
     def __init__(self, config: Optional[PathLike] = None, weights: Optional[PathLike] = None, *, model: Optional[str] = None, random_init: bool = False, seed: int = 0) -> None: ...
     @property
     def random_init(self) -> bool: ...
-    def register(self, ref: CloudLike, src: CloudLike, method: str = "se3et", **options: Any) -> RegistrationResult: ...
+    def register(
+        self,
+        ref: Optional[CloudLike] = None,
+        src: Optional[CloudLike] = None,
+        method: str = "se3et",
+        *,
+        source: Optional[CloudLike] = None,
+        target: Optional[CloudLike] = None,
+        init: Optional[npt.ArrayLike] = None,
+        **options: Any,
+    ) -> RegistrationResult: ...
     def features(self, cloud: CloudLike) -> Dict[str, npt.NDArray[np.float32]]: ...

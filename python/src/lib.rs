@@ -14,180 +14,26 @@ use std::sync::{Arc, Mutex};
 use nalgebra::{Isometry3, Matrix4};
 use numpy::ndarray::Array2;
 use numpy::{PyArray2, PyReadonlyArrayDyn, PyUntypedArrayMethods};
-use pyo3::create_exception;
-use pyo3::exceptions::PyException;
 use pyo3::prelude::*;
 use se3et::auto::{AutoConfig, register_auto};
 use se3et::cloud::CloudError;
 use se3et::cloud::voxel::{VoxelMode, voxel_subsample_points};
-use se3et::data::DataError;
-use se3et::model::ModelError;
 use se3et::network::{LoadedNetwork, NetworkOptions};
-use se3et::registration::RegistrationError;
 use se3et::registration::benchmark::{GroundTruthPair, read_pairs_csv};
 use se3et::registration::metrics::{INLIER_RADIUS_3DMATCH_M, inlier_ratio, rre_deg, rte_m};
 use se3et::registration::pipeline::{CorrespondencePoints, matrix_rows};
-use se3et::render::{RenderConfig, RenderError, render_registration};
-use se3et::{FpfhPipelineConfig, InputScale, Method, PointCloud, RegisterOptions};
+use se3et::registration::refine::refine_icp;
+use se3et::render::{RenderConfig, render_registration};
+use se3et::{InputScale, Method, PointCloud, RegisterOptions};
 
-create_exception!(
-    se3et,
-    Se3etError,
-    PyException,
-    "Base class of every se3et error; the message is the Rust error chain's."
-);
-create_exception!(
-    se3et,
-    IoError,
-    Se3etError,
-    "A file could not be read or written."
-);
-create_exception!(
-    se3et,
-    FormatError,
-    Se3etError,
-    "A file's contents are malformed or in an unsupported format."
-);
-create_exception!(
-    se3et,
-    InvalidInputError,
-    Se3etError,
-    "Unusable input: wrong shape or dtype, empty, non-finite, too few points."
-);
-create_exception!(
-    se3et,
-    ConfigError,
-    Se3etError,
-    "A bad option, setting or model configuration."
-);
-create_exception!(
-    se3et,
-    WeightsError,
-    Se3etError,
-    "Network weights that do not match the configuration or cannot be read."
-);
-create_exception!(
-    se3et,
-    RegistrationFailed,
-    Se3etError,
-    "The method ran on valid input but could not produce an estimate."
-);
+mod errors;
+mod options;
 
-/// The exception class name of an error chain: the first typed error found, from the outermost.
-/// The exception class of a cloud reader's error.
-fn cloud_error_kind(error: &CloudError) -> &'static str {
-    match error {
-        CloudError::Io { .. } => "IoError",
-        CloudError::NonFinitePoint { .. }
-        | CloudError::EmptyCloud { .. }
-        | CloudError::InvalidVoxelSize { .. } => "InvalidInputError",
-        CloudError::InvalidConfig { .. } => "ConfigError",
-        _ => "FormatError",
-    }
-}
-
-fn classify(error: &anyhow::Error) -> &'static str {
-    for cause in error.chain() {
-        if let Some(e) = cause.downcast_ref::<BindingError>() {
-            return e.kind;
-        }
-        if let Some(e) = cause.downcast_ref::<CloudError>() {
-            return cloud_error_kind(e);
-        }
-        if let Some(e) = cause.downcast_ref::<ModelError>() {
-            return match e {
-                ModelError::Io { .. } => "IoError",
-                ModelError::Config(_) | ModelError::ConfigFile { .. } => "ConfigError",
-                ModelError::Safetensors { .. }
-                | ModelError::MissingKeys { .. }
-                | ModelError::UnexpectedKeys { .. }
-                | ModelError::ShapeMismatch { .. }
-                | ModelError::DerivedTableMismatch { .. } => "WeightsError",
-                ModelError::InvalidInput(_) | ModelError::Cloud(_) => "InvalidInputError",
-                _ => "RegistrationFailed",
-            };
-        }
-        if let Some(e) = cause.downcast_ref::<RegistrationError>() {
-            return match e {
-                RegistrationError::Io { .. } => "IoError",
-                RegistrationError::Parse { .. } => "FormatError",
-                RegistrationError::InvalidConfig { .. } => "ConfigError",
-                RegistrationError::TooFewPoints { .. }
-                | RegistrationError::NonFinite { .. }
-                | RegistrationError::EmptyInput { .. }
-                | RegistrationError::LengthMismatch { .. } => "InvalidInputError",
-                _ => "RegistrationFailed",
-            };
-        }
-        if let Some(e) = cause.downcast_ref::<DataError>() {
-            return match e {
-                DataError::Io { .. } => "IoError",
-                // A cloud reader's error (`.pth` aside, `read_cloud` reads through the cloud crate).
-                DataError::Cloud(inner) => cloud_error_kind(inner),
-                _ => "FormatError",
-            };
-        }
-        if let Some(e) = cause.downcast_ref::<RenderError>() {
-            return match e {
-                RenderError::EmptyCloud { .. } => "InvalidInputError",
-                RenderError::InvalidConfig(_) => "ConfigError",
-                RenderError::Draw { .. } => "IoError",
-            };
-        }
-        if cause.downcast_ref::<serde_json::Error>().is_some() {
-            return "ConfigError";
-        }
-        if cause.downcast_ref::<std::io::Error>().is_some() {
-            return "IoError";
-        }
-    }
-    "Se3etError"
-}
-
-/// The exception of class `kind` (a name [`classify`] returns) with `message`.
-fn exception(kind: &str, message: String) -> PyErr {
-    match kind {
-        "IoError" => IoError::new_err(message),
-        "FormatError" => FormatError::new_err(message),
-        "InvalidInputError" => InvalidInputError::new_err(message),
-        "ConfigError" => ConfigError::new_err(message),
-        "WeightsError" => WeightsError::new_err(message),
-        "RegistrationFailed" => RegistrationFailed::new_err(message),
-        _ => Se3etError::new_err(message),
-    }
-}
-
-fn to_py_err(error: anyhow::Error) -> PyErr {
-    exception(classify(&error), format!("{error:#}"))
-}
-
-/// An error of the bindings themselves (bad options), with its exception class.
-#[derive(Debug)]
-struct BindingError {
-    kind: &'static str,
-    message: String,
-}
-
-impl BindingError {
-    fn invalid(message: impl Into<String>) -> PyErr {
-        InvalidInputError::new_err(message.into())
-    }
-
-    fn config(message: impl Into<String>) -> anyhow::Error {
-        anyhow::Error::new(Self {
-            kind: "ConfigError",
-            message: message.into(),
-        })
-    }
-}
-
-impl std::fmt::Display for BindingError {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(&self.message)
-    }
-}
-
-impl std::error::Error for BindingError {}
+use errors::{
+    BindingError, ConfigError, FormatError, InvalidInputError, IoError, RegistrationFailed,
+    Se3etError, WeightsError, classify, to_py_err,
+};
+use options::{MethodOptions, check_weights};
 
 /// The pool of `set_num_threads`; `None` runs in rayon's global pool.
 static POOL: Mutex<Option<Arc<rayon::ThreadPool>>> = Mutex::new(None);
@@ -322,217 +168,66 @@ fn matrix_to_array<'py>(py: Python<'py>, t: &Isometry3<f64>) -> Bound<'py, PyArr
     PyArray2::from_owned_array(py, array)
 }
 
-/// Keys of `json` (an options object) that `template` (a serialised config) lacks.
-fn unknown_keys(json: &serde_json::Value, template: &serde_json::Value) -> Vec<String> {
-    match (json, template) {
-        (serde_json::Value::Object(given), serde_json::Value::Object(known)) => given
-            .keys()
-            .filter(|k| !known.contains_key(*k))
-            .cloned()
-            .collect(),
-        _ => Vec::new(),
-    }
-}
-
-/// The option keys of the network (methods "se3et" and "auto").
-const NETWORK_KEYS: [&str; 7] = [
-    "model",
-    "config",
-    "weights",
-    "random_init",
-    "seed",
-    "profile",
-    "scale",
-];
-
-/// The network options of an options object (its other keys are ignored here).
-fn network_options(
-    object: &serde_json::Map<String, serde_json::Value>,
-) -> anyhow::Result<NetworkOptions> {
-    let options = NetworkOptions {
-        model: object
-            .get("model")
-            .and_then(|v| v.as_str())
-            .map(String::from),
-        config_path: object
-            .get("config")
-            .and_then(|v| v.as_str())
-            .map(PathBuf::from),
-        weights_path: object
-            .get("weights")
-            .and_then(|v| v.as_str())
-            .map(PathBuf::from),
-        random_init: object
-            .get("random_init")
-            .and_then(serde_json::Value::as_bool)
-            .unwrap_or(false),
-        seed: object
-            .get("seed")
-            .and_then(serde_json::Value::as_u64)
-            .unwrap_or(0),
-        profile: object
-            .get("profile")
-            .and_then(serde_json::Value::as_bool)
-            .unwrap_or(false),
-        scale: match object.get("scale") {
-            None => InputScale::Auto,
-            Some(serde_json::Value::Number(f)) => {
-                InputScale::Factor(f.as_f64().unwrap_or(f64::NAN))
-            }
-            Some(other) => other
-                .as_str()
-                .unwrap_or_default()
-                .parse()
-                .map_err(BindingError::config)?,
-        },
+/// A 4x4 guess of `ref_from_src` (any numeric array-like), checked to be a rigid transform.
+fn guess_from(init: Option<&Bound<'_, PyAny>>) -> PyResult<Option<Isometry3<f64>>> {
+    let Some(init) = init else {
+        return Ok(None);
     };
-    check_weights(&options)?;
-    Ok(options)
-}
-
-/// The options of one method, parsed from the JSON object the Python layer builds.
-#[derive(Debug, Clone)]
-enum MethodOptions {
-    Auto(Box<AutoConfig>, NetworkOptions),
-    Fpfh(Box<FpfhPipelineConfig>),
-    Se3et(NetworkOptions),
-}
-
-impl MethodOptions {
-    fn parse(method: &str, options_json: &str) -> anyhow::Result<Self> {
-        let json: serde_json::Value = serde_json::from_str(options_json)?;
-        match method {
-            "fpfh" => {
-                let template = serde_json::to_value(FpfhPipelineConfig::default())?;
-                let unknown = unknown_keys(&json, &template);
-                if !unknown.is_empty() {
-                    return Err(BindingError::config(format!(
-                        "unknown fpfh option(s) {unknown:?}; the options are the fields of \
-                         FpfhPipelineConfig: {:?}",
-                        template.as_object().map(|o| o.keys().collect::<Vec<_>>())
-                    )));
-                }
-                Ok(Self::Fpfh(Box::new(serde_json::from_value(json)?)))
-            }
-            "se3et" => {
-                let object = json.as_object().cloned().unwrap_or_default();
-                let unknown: Vec<&String> = object
-                    .keys()
-                    .filter(|k| !NETWORK_KEYS.contains(&k.as_str()))
-                    .collect();
-                if !unknown.is_empty() {
-                    return Err(BindingError::config(format!(
-                        "unknown se3et option(s) {unknown:?}; known: {NETWORK_KEYS:?}"
-                    )));
-                }
-                Ok(Self::Se3et(network_options(&object)?))
-            }
-            "auto" => {
-                // The network's keys, the auto method's own, and the FPFH pipeline's fields
-                // (flat, as for method="fpfh"); `seed` seeds both methods.
-                let object = json.as_object().cloned().unwrap_or_default();
-                let network = network_options(&object)?;
-                let auto_template = serde_json::to_value(AutoConfig::default())?;
-                let fpfh_template = serde_json::to_value(FpfhPipelineConfig::default())?;
-                let (mut auto, mut fpfh) = (serde_json::Map::new(), serde_json::Map::new());
-                let mut unknown = Vec::new();
-                for (key, value) in object {
-                    if key == "seed" {
-                        fpfh.insert(key, value);
-                        continue;
-                    }
-                    if NETWORK_KEYS.contains(&key.as_str()) {
-                        continue;
-                    }
-                    if key != "fpfh" && auto_template.get(&key).is_some() {
-                        auto.insert(key, value);
-                    } else if fpfh_template.get(&key).is_some() {
-                        fpfh.insert(key, value);
-                    } else {
-                        unknown.push(key);
-                    }
-                }
-                if !unknown.is_empty() {
-                    return Err(BindingError::config(format!(
-                        "unknown auto option(s) {unknown:?}; the options are the network's \
-                         {NETWORK_KEYS:?}, the fields of AutoConfig {:?} and those of \
-                         FpfhPipelineConfig {:?}",
-                        auto_template
-                            .as_object()
-                            .map(|o| o.keys().filter(|k| *k != "fpfh").collect::<Vec<_>>()),
-                        fpfh_template
-                            .as_object()
-                            .map(|o| o.keys().collect::<Vec<_>>())
-                    )));
-                }
-                let mut config: AutoConfig =
-                    serde_json::from_value(serde_json::Value::Object(auto))?;
-                config.fpfh = serde_json::from_value(serde_json::Value::Object(fpfh))?;
-                Ok(Self::Auto(Box::new(config), network))
-            }
-            other => Err(BindingError::config(format!(
-                "unknown method {other:?}: expected 'auto', 'fpfh' or 'se3et'"
-            ))),
-        }
+    let rows: Vec<Vec<f64>> = init
+        .extract()
+        .map_err(|e| BindingError::invalid(format!("init must be a 4x4 array of numbers: {e}")))?;
+    if rows.len() != 4 || rows.iter().any(|r| r.len() != 4) {
+        return Err(BindingError::invalid(format!(
+            "init must be a 4x4 matrix, got {} rows of lengths {:?}",
+            rows.len(),
+            rows.iter().map(Vec::len).collect::<Vec<_>>()
+        )));
     }
-
-    /// The same options with the random choices seeded by `seed`.
-    fn with_seed(&self, seed: u64) -> Self {
-        match self {
-            Self::Fpfh(c) => Self::Fpfh(Box::new(FpfhPipelineConfig {
-                seed,
-                ..(**c).clone()
-            })),
-            Self::Se3et(o) => Self::Se3et(NetworkOptions { seed, ..o.clone() }),
-            Self::Auto(c, o) => {
-                let mut config = (**c).clone();
-                config.fpfh.seed = seed;
-                Self::Auto(Box::new(config), o.clone())
-            }
-        }
-    }
-
-    fn seed(&self) -> u64 {
-        match self {
-            Self::Fpfh(c) => c.seed,
-            Self::Se3et(o) => o.seed,
-            Self::Auto(c, _) => c.fpfh.seed,
-        }
-    }
-}
-
-/// [`NetworkOptions::validate`] and the shipped model's name as a `ConfigError`, before anything
-/// is loaded.
-fn check_weights(options: &NetworkOptions) -> anyhow::Result<()> {
-    options
-        .validate()
-        .and_then(|()| se3et::models::shipped_model(options.model.as_deref()).map(|_| ()))
-        .map_err(|error| BindingError::config(error.to_string()))
+    let m = Matrix4::from_fn(|i, j| rows[i][j]);
+    se3et::geometry::se3::isometry_from_matrix(&m)
+        .map(Some)
+        .map_err(|e| BindingError::invalid(format!("init is not a rigid transform: {e}")))
 }
 
 /// Registers with `options`; the se3et method uses `model` when given (one load for many pairs).
+/// A guess `init` is one more hypothesis of `auto`; for the other methods it competes with their
+/// answer on the clouds ([`se3et::guess::with_guess`]).
 fn register_with(
     ref_: &PointCloud,
     src: &PointCloud,
     options: &MethodOptions,
     model: Option<&LoadedNetwork>,
+    init: Option<&Isometry3<f64>>,
 ) -> anyhow::Result<se3et::RegistrationResult> {
-    match (options, model) {
-        (MethodOptions::Fpfh(config), _) => Ok(se3et::register(
+    let answer = match (options, model) {
+        (MethodOptions::Auto(c, o), Some(m)) => {
+            return Ok(register_auto(m, ref_, src, o, c, init)?.result);
+        }
+        (MethodOptions::Auto(c, o), None) => {
+            return Ok(register_auto(&LoadedNetwork::load(o)?, ref_, src, o, c, init)?.result);
+        }
+        (MethodOptions::Fpfh(config), _) => se3et::register(
             ref_,
             src,
             &RegisterOptions {
                 method: Method::Fpfh,
                 fpfh: (**config).clone(),
             },
-        )?),
-        (MethodOptions::Se3et(o), Some(m)) => m.register(ref_, src, o),
-        (MethodOptions::Se3et(o), None) => se3et::network::register_se3et(ref_, src, o),
-        (MethodOptions::Auto(c, o), Some(m)) => Ok(register_auto(m, ref_, src, o, c)?.result),
-        (MethodOptions::Auto(c, o), None) => {
-            Ok(register_auto(&LoadedNetwork::load(o)?, ref_, src, o, c)?.result)
-        }
-    }
+        )?,
+        (MethodOptions::Se3et(o), Some(m)) => m.register(ref_, src, o)?,
+        (MethodOptions::Se3et(o), None) => se3et::network::register_se3et(ref_, src, o)?,
+    };
+    let Some(guess) = init else {
+        return Ok(answer);
+    };
+    let config = match options {
+        MethodOptions::Fpfh(fpfh) => AutoConfig {
+            fpfh: (**fpfh).clone(),
+            ..AutoConfig::default()
+        },
+        _ => AutoConfig::default(),
+    };
+    se3et::guess::with_guess(ref_, src, answer, guess, &config)
 }
 
 /// The result of a registration (see `se3et.RegistrationResult` in the stubs).
@@ -684,37 +379,59 @@ impl RegistrationResult {
     }
 }
 
-fn run_registration(
-    py: Python<'_>,
-    ref_: &Bound<'_, PyAny>,
-    src: &Bound<'_, PyAny>,
-    options: MethodOptions,
-    model: Option<&LoadedNetwork>,
-) -> PyResult<RegistrationResult> {
-    let ref_cloud = cloud_from(py, ref_, "ref")?;
-    let src_cloud = cloud_from(py, src, "src")?;
-    let result = compute(py, || {
-        register_with(&ref_cloud, &src_cloud, &options, model)
-    })?;
-    Ok(RegistrationResult {
+/// A result with the clouds it was computed on (for `correspondences`, `render`).
+fn result_with_clouds(
+    result: se3et::RegistrationResult,
+    ref_cloud: PointCloud,
+    src_cloud: PointCloud,
+) -> RegistrationResult {
+    RegistrationResult {
         result,
         ref_points: Arc::new(ref_cloud.points),
         src_points: Arc::new(src_cloud.points),
-    })
+    }
 }
 
 /// Registers `src` onto `ref`: `method` is "auto", "fpfh" or "se3et", `options_json` a JSON
-/// object of the method's options.
+/// object of the method's options, `init` an optional 4x4 guess of `ref_from_src`.
 #[pyfunction]
+#[pyo3(signature = (ref_, src, method, options_json, init = None))]
 fn register(
     py: Python<'_>,
     ref_: &Bound<'_, PyAny>,
     src: &Bound<'_, PyAny>,
     method: &str,
     options_json: &str,
+    init: Option<&Bound<'_, PyAny>>,
 ) -> PyResult<RegistrationResult> {
     let options = MethodOptions::parse(method, options_json).map_err(to_py_err)?;
-    run_registration(py, ref_, src, options, None)
+    let guess = guess_from(init)?;
+    let ref_cloud = cloud_from(py, ref_, "ref")?;
+    let src_cloud = cloud_from(py, src, "src")?;
+    let result = compute(py, || {
+        register_with(&ref_cloud, &src_cloud, &options, None, guess.as_ref())
+    })?;
+    Ok(result_with_clouds(result, ref_cloud, src_cloud))
+}
+
+/// Refines the 4x4 guess `init` of `ref_from_src` by point-to-plane ICP alone
+/// (`se3et::registration::refine`); `options_json` holds fields of `RefineConfig`.
+#[pyfunction]
+fn refine(
+    py: Python<'_>,
+    ref_: &Bound<'_, PyAny>,
+    src: &Bound<'_, PyAny>,
+    init: &Bound<'_, PyAny>,
+    options_json: &str,
+) -> PyResult<RegistrationResult> {
+    let config = options::refine_config(options_json).map_err(to_py_err)?;
+    let guess = guess_from(Some(init))?.unwrap_or_else(Isometry3::identity);
+    let ref_cloud = cloud_from(py, ref_, "ref")?;
+    let src_cloud = cloud_from(py, src, "src")?;
+    let result = compute(py, || {
+        Ok(refine_icp(&ref_cloud, &src_cloud, &guess, &config)?)
+    })?;
+    Ok(result_with_clouds(result, ref_cloud, src_cloud))
 }
 
 /// Reads a cloud file (format by extension) into an (N, 3) float32 array.
@@ -861,7 +578,7 @@ fn evaluate_one(
         error_type: None,
     };
     let outcome = load_pair_clouds(fragments, &record.pair)
-        .and_then(|(r, s)| register_with(&r, &s, &options.with_seed(seed), model));
+        .and_then(|(r, s)| register_with(&r, &s, &options.with_seed(seed), model, None));
     match outcome {
         Ok(result) => {
             record.est_ref_from_src = Some(matrix_rows(&result.ref_from_src));
@@ -982,8 +699,9 @@ impl Model {
     }
 
     /// Registers `src` onto `ref` with this model: `method` "se3et" (the network alone) or
-    /// "auto" (with the FPFH pipeline; `options_json` its options, as `register`'s).
-    #[pyo3(signature = (ref_, src, method = "se3et", options_json = "{}"))]
+    /// "auto" (with the FPFH pipeline; `options_json` its options, as `register`'s); `init` as
+    /// `register`'s.
+    #[pyo3(signature = (ref_, src, method = "se3et", options_json = "{}", init = None))]
     fn register(
         &self,
         py: Python<'_>,
@@ -991,19 +709,19 @@ impl Model {
         src: &Bound<'_, PyAny>,
         method: &str,
         options_json: &str,
+        init: Option<&Bound<'_, PyAny>>,
     ) -> PyResult<RegistrationResult> {
+        let options = self.method_options(method, options_json)?;
+        let guess = guess_from(init)?;
         let ref_cloud = cloud_from(py, ref_, "ref")?;
         let src_cloud = cloud_from(py, src, "src")?;
-        let options = self.method_options(method, options_json)?;
         let result = compute(py, || {
-            self.with_model(|m| register_with(&ref_cloud, &src_cloud, &options, Some(m)))
-                .map_err(|e| anyhow::anyhow!("{e}"))?
+            self.with_model(|m| {
+                register_with(&ref_cloud, &src_cloud, &options, Some(m), guess.as_ref())
+            })
+            .map_err(|e| anyhow::anyhow!("{e}"))?
         })?;
-        Ok(RegistrationResult {
-            result,
-            ref_points: Arc::new(ref_cloud.points),
-            src_points: Arc::new(src_cloud.points),
-        })
+        Ok(result_with_clouds(result, ref_cloud, src_cloud))
     }
 
     /// Backbone features of one cloud: a dict of `points_f` (N_f, 3), `feats_f` (N_f, D_f),
@@ -1075,6 +793,7 @@ fn _se3et(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<RegistrationResult>()?;
     m.add_class::<Model>()?;
     m.add_function(wrap_pyfunction!(register, m)?)?;
+    m.add_function(wrap_pyfunction!(refine, m)?)?;
     m.add_function(wrap_pyfunction!(read_cloud, m)?)?;
     m.add_function(wrap_pyfunction!(write_cloud, m)?)?;
     m.add_function(wrap_pyfunction!(voxel_downsample, m)?)?;

@@ -1,5 +1,5 @@
 //! Classical registration and evaluation: correspondence and feature RANSAC, ICP, normals and FPFH,
-//! the global FPFH pipeline, and the metrics of the SE3ET evaluation (RR, IR, FMR, RRE, RTE).
+//! the global FPFH pipeline, ICP alone from a guess, and the metrics of the SE3ET evaluation (RR, IR, FMR, RRE, RTE).
 
 pub mod benchmark;
 pub mod cycles;
@@ -12,6 +12,7 @@ pub mod normals;
 pub mod pipeline;
 pub mod plausibility;
 pub mod ransac;
+pub mod refine;
 pub mod scale;
 pub mod verify;
 

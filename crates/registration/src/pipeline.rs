@@ -304,6 +304,21 @@ impl Default for FpfhPipelineConfig {
 }
 
 impl FpfhPipelineConfig {
+    /// Steps 0–2 of the pipeline as [`prepare_clouds`] runs them.
+    #[must_use]
+    pub fn preparation(&self) -> CloudPreparation {
+        CloudPreparation {
+            voxel_size: self.voxel_size,
+            auto_voxel: self.auto_voxel,
+            voxel_mode: self.voxel_mode,
+            normal_radius_factor: self.normal_radius_factor,
+            normal_max_nn: self.normal_max_nn,
+            normal_orientation: self.normal_orientation,
+            min_points: self.ransac.ransac_n,
+            min_subsampled_points: self.reliability.min_subsampled_points,
+        }
+    }
+
     fn validate(&self) -> Result<(), RegistrationError> {
         let invalid = |field, value: f64| {
             Err(RegistrationError::InvalidConfig {
@@ -312,11 +327,6 @@ impl FpfhPipelineConfig {
             })
         };
         let positive = |v: f64| v.is_finite() && v > 0.0;
-        if let VoxelSize::Fixed(m) = self.voxel_size
-            && !positive(f64::from(m))
-        {
-            return invalid("voxel_size", f64::from(m));
-        }
         for (field, value) in [
             ("normal_radius_factor", self.normal_radius_factor),
             ("feature_radius_factor", self.feature_radius_factor),
@@ -332,14 +342,14 @@ impl FpfhPipelineConfig {
 }
 
 /// Stage timer that fills `timings_ms`.
-struct Stopwatch {
+pub(crate) struct Stopwatch {
     start: Instant,
     last: Instant,
     timings_ms: BTreeMap<String, f64>,
 }
 
 impl Stopwatch {
-    fn new() -> Self {
+    pub(crate) fn new() -> Self {
         let now = Instant::now();
         Self {
             start: now,
@@ -348,14 +358,14 @@ impl Stopwatch {
         }
     }
 
-    fn lap(&mut self, stage: &str) {
+    pub(crate) fn lap(&mut self, stage: &str) {
         let now = Instant::now();
         self.timings_ms
             .insert(stage.to_string(), (now - self.last).as_secs_f64() * 1e3);
         self.last = now;
     }
 
-    fn finish(mut self) -> BTreeMap<String, f64> {
+    pub(crate) fn finish(mut self) -> BTreeMap<String, f64> {
         self.timings_ms
             .insert("total".into(), self.start.elapsed().as_secs_f64() * 1e3);
         self.timings_ms
@@ -381,10 +391,11 @@ pub fn register_fpfh(
     Ok(register_fpfh_with_clouds(ref_, src, config)?.0)
 }
 
-/// What the FPFH pipeline computed on the way to its estimate, for methods that build on it
-/// (the `auto` method verifies and refines other hypotheses on the same clouds).
+/// The two clouds as the classical methods work on them: subsampled at one voxel, with normals
+/// (the FPFH pipeline, [`crate::refine`], and the `auto` method, which refines and verifies
+/// other hypotheses on the same clouds).
 #[derive(Debug, Clone, PartialEq)]
-pub struct FpfhClouds {
+pub struct PreparedClouds {
     /// The subsampled ref cloud, `(M, 3)`.
     pub ref_points: Vec<[f32; 3]>,
     /// Its unit normals, `(M, 3)`, oriented as configured.
@@ -393,7 +404,8 @@ pub struct FpfhClouds {
     pub src_points: Vec<[f32; 3]>,
     /// Its unit normals, `(N, 3)`.
     pub src_normals: Vec<[f32; 3]>,
-    /// The feature matches, `(C, 2)` as `[src_index, ref_index]`.
+    /// The FPFH feature matches, `(C, 2)` as `[src_index, ref_index]`; empty when no features
+    /// were matched ([`prepare_clouds`]).
     pub pairs: Vec<[usize; 2]>,
     /// The voxel size, metres.
     pub voxel_size_m: f64,
@@ -401,19 +413,65 @@ pub struct FpfhClouds {
     pub spacing_m: f64,
 }
 
-/// [`register_fpfh`], also returning its subsampled clouds, normals and matches.
+/// How [`prepare_clouds`] subsamples and estimates normals; radii are multiples of the voxel.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CloudPreparation {
+    /// Voxel size: `auto` (chosen from both clouds by `auto_voxel`) or metres.
+    pub voxel_size: VoxelSize,
+    /// How the automatic voxel size is chosen.
+    pub auto_voxel: AutoVoxelConfig,
+    /// Voxel rule.
+    pub voxel_mode: VoxelMode,
+    /// Normal search radius, in voxels.
+    pub normal_radius_factor: f64,
+    /// Normal search neighbour cap.
+    pub normal_max_nn: usize,
+    /// Normal orientation.
+    pub normal_orientation: NormalOrientation,
+    /// Fewest points a subsampled cloud must keep (fewer is an error).
+    pub min_points: usize,
+    /// Below this many points in a subsampled cloud the voxel is too coarse (a warning, and
+    /// the result is not reliable).
+    pub min_subsampled_points: usize,
+}
+
+/// What [`prepare`] returns besides the clouds.
+pub(crate) struct Prepared {
+    pub(crate) clouds: PreparedClouds,
+    pub(crate) voxel_size_source: VoxelSource,
+    pub(crate) coarse_voxel: bool,
+    pub(crate) warnings: Vec<String>,
+}
+
+/// Subsamples both clouds at one voxel and estimates their normals (steps 0–2 of the FPFH
+/// pipeline, which [`crate::refine`] shares).
 ///
 /// # Errors
-/// As [`register_fpfh`].
-pub fn register_fpfh_with_clouds(
+/// As [`register_fpfh`] for bad clouds, a bad voxel size or too few points.
+pub fn prepare_clouds(
     ref_: &PointCloud,
     src: &PointCloud,
-    config: &FpfhPipelineConfig,
-) -> Result<(RegistrationResult, FpfhClouds), RegistrationError> {
-    config.validate()?;
+    preparation: &CloudPreparation,
+) -> Result<PreparedClouds, RegistrationError> {
+    Ok(prepare(ref_, src, preparation, &mut Stopwatch::new())?.clouds)
+}
+
+pub(crate) fn prepare(
+    ref_: &PointCloud,
+    src: &PointCloud,
+    preparation: &CloudPreparation,
+    clock: &mut Stopwatch,
+) -> Result<Prepared, RegistrationError> {
     check_points(&ref_.points, "ref cloud")?;
     check_points(&src.points, "src cloud")?;
-    let mut clock = Stopwatch::new();
+    if let VoxelSize::Fixed(m) = preparation.voxel_size
+        && !(m.is_finite() && m > 0.0)
+    {
+        return Err(RegistrationError::InvalidConfig {
+            field: "voxel_size",
+            reason: format!("must be finite and > 0, got {m}"),
+        });
+    }
     let mut warnings = Vec::new();
     if ref_.points == src.points {
         // Not an error (the identity is exact), but never a silent identity.
@@ -421,18 +479,18 @@ pub fn register_fpfh_with_clouds(
     }
 
     // 0. Scale: the voxel size and the point spacing the plausibility checks are tied to.
-    let (voxel_size_m, voxel_size_source, ref_scale, src_scale) = match config.voxel_size {
+    let (voxel_size_m, voxel_size_source, ref_scale, src_scale) = match preparation.voxel_size {
         VoxelSize::Auto => {
             let VoxelChoice {
                 voxel_size_m,
                 ref_scale,
                 src_scale,
                 ..
-            } = choose_voxel_size(&ref_.points, &src.points, &config.auto_voxel)?;
+            } = choose_voxel_size(&ref_.points, &src.points, &preparation.auto_voxel)?;
             (voxel_size_m, VoxelSource::Auto, ref_scale, src_scale)
         }
         VoxelSize::Fixed(m) => {
-            let sample = config.auto_voxel.sample_points;
+            let sample = preparation.auto_voxel.sample_points;
             (
                 m,
                 VoxelSource::User,
@@ -443,21 +501,20 @@ pub fn register_fpfh_with_clouds(
     };
     let spacing = ref_scale.spacing_m.max(src_scale.spacing_m);
     let voxel = f64::from(voxel_size_m);
-    let threshold = config.distance_threshold_factor * voxel;
     clock.lap("scale");
 
     // 1. Voxel subsampling.
     let subsample = |cloud: &PointCloud, what: &'static str| {
-        let points = voxel_subsample_points(&cloud.points, voxel_size_m, config.voxel_mode)
+        let points = voxel_subsample_points(&cloud.points, voxel_size_m, preparation.voxel_mode)
             .map_err(|e| RegistrationError::Pipeline {
                 stage: "voxel",
                 reason: format!("{what}: {e}"),
             })?;
-        if points.len() < config.ransac.ransac_n {
+        if points.len() < preparation.min_points {
             return Err(RegistrationError::TooFewPoints {
                 what,
                 got: points.len(),
-                need: config.ransac.ransac_n,
+                need: preparation.min_points,
             });
         }
         Ok(points)
@@ -466,12 +523,12 @@ pub fn register_fpfh_with_clouds(
     let src_points = subsample(src, "src cloud after voxel subsampling")?;
     clock.lap("voxel");
     let fewest = ref_points.len().min(src_points.len());
-    let coarse_voxel = fewest < config.reliability.min_subsampled_points;
+    let coarse_voxel = fewest < preparation.min_subsampled_points;
     if coarse_voxel {
         warnings.push(format!(
             "the voxel ({voxel_size_m} m) is too coarse for these clouds: one keeps only {fewest} \
              points (fewer than {}; extent {:.3} m, point spacing {:.4} m); try --voxel-size auto",
-            config.reliability.min_subsampled_points,
+            preparation.min_subsampled_points,
             ref_scale.extent_m.max(src_scale.extent_m),
             spacing
         ));
@@ -480,14 +537,58 @@ pub fn register_fpfh_with_clouds(
     // 2. Normals.
     let normal_config = NormalConfig {
         search: NeighborSearch::Hybrid {
-            radius_m: config.normal_radius_factor * voxel,
-            max_nn: config.normal_max_nn,
+            radius_m: preparation.normal_radius_factor * voxel,
+            max_nn: preparation.normal_max_nn,
         },
-        orientation: config.normal_orientation,
+        orientation: preparation.normal_orientation,
     };
     let ref_normals = estimate_normals(&ref_points, &normal_config)?;
     let src_normals = estimate_normals(&src_points, &normal_config)?;
     clock.lap("normals");
+    Ok(Prepared {
+        clouds: PreparedClouds {
+            ref_points,
+            ref_normals,
+            src_points,
+            src_normals,
+            pairs: Vec::new(),
+            voxel_size_m: voxel,
+            spacing_m: spacing,
+        },
+        voxel_size_source,
+        coarse_voxel,
+        warnings,
+    })
+}
+
+/// [`register_fpfh`], also returning its subsampled clouds, normals and matches.
+///
+/// # Errors
+/// As [`register_fpfh`].
+pub fn register_fpfh_with_clouds(
+    ref_: &PointCloud,
+    src: &PointCloud,
+    config: &FpfhPipelineConfig,
+) -> Result<(RegistrationResult, PreparedClouds), RegistrationError> {
+    config.validate()?;
+    let mut clock = Stopwatch::new();
+    // 0.–2. Scale, voxel subsampling, normals.
+    let Prepared {
+        clouds,
+        voxel_size_source,
+        coarse_voxel,
+        mut warnings,
+    } = prepare(ref_, src, &config.preparation(), &mut clock)?;
+    let PreparedClouds {
+        ref_points,
+        ref_normals,
+        src_points,
+        src_normals,
+        voxel_size_m: voxel,
+        spacing_m: spacing,
+        ..
+    } = clouds;
+    let threshold = config.distance_threshold_factor * voxel;
 
     // 3. FPFH.
     let fpfh_config = FpfhConfig {
@@ -589,7 +690,7 @@ pub fn register_fpfh_with_clouds(
         correspondences: Some(correspondences),
         hypotheses: Vec::new(),
     };
-    let clouds = FpfhClouds {
+    let clouds = PreparedClouds {
         ref_points,
         ref_normals,
         src_points,

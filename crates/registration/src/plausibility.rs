@@ -215,9 +215,10 @@ pub fn plausibility_on_index(
         }
         if coverage < config.min_coverage {
             failures.push(format!(
-                "the inliers cover {:.0}% of the overlap (at least {:.0}%): they sit in one part \
-                 of it",
-                100.0 * coverage,
+                "the inliers cover {:.1}% of the overlap (at least {:.1}% needed): they sit in \
+                 one part of it",
+                // Rounded down: 73.96% must not print as the 74% it falls short of.
+                (1000.0 * coverage).floor() / 10.0,
                 100.0 * config.min_coverage
             ));
         }

@@ -45,8 +45,15 @@ impl Teacher for AutoTeacher {
         let read =
             |path: &Path| crate::read_cloud(path).map_err(|e| format!("{}: {e}", path.display()));
         let (ref_, src) = (read(ref_path)?, read(src_path)?);
-        let outcome = register_auto(&self.network, &ref_, &src, &self.options, &self.config)
-            .map_err(|e| format!("{e:#}"))?;
+        let outcome = register_auto(
+            &self.network,
+            &ref_,
+            &src,
+            &self.options,
+            &self.config,
+            None,
+        )
+        .map_err(|e| format!("{e:#}"))?;
         let result = outcome.result;
         let chosen = result.hypotheses.iter().find(|h| h.chosen);
         Ok(PseudoLabel::new(

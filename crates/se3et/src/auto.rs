@@ -26,11 +26,12 @@ use nalgebra::Isometry3;
 use serde::{Deserialize, Serialize};
 
 use se3et_cloud::PointCloud;
-use se3et_registration::icp::{Icp, IcpConfig, IcpMethod};
 use se3et_registration::pipeline::{
-    FpfhClouds, FpfhPipelineConfig, RegistrationResult, register_fpfh_with_clouds,
+    CorrespondencePoints, FpfhPipelineConfig, PreparedClouds, RegistrationResult,
+    register_fpfh_with_clouds,
 };
 use se3et_registration::ransac::{CorrespondenceRansac, RansacConfig};
+use se3et_registration::refine::icp_stages;
 use se3et_registration::verify::{CloudWithNormals, Hypothesis, Verifier, VerifyConfig};
 
 use crate::PoseChoice;
@@ -60,6 +61,17 @@ pub struct AutoConfig {
     pub agreement_voxels: f64,
     /// Lowest verification score of a reliable answer that only one method found. Default 0.6.
     pub min_reliable_score: f64,
+}
+
+impl Candidate {
+    pub(crate) fn to_refine(source: String, pose: Isometry3<f64>) -> Self {
+        Self {
+            source,
+            pose,
+            refine: true,
+            refined: false,
+        }
+    }
 }
 
 impl Default for AutoConfig {
@@ -95,13 +107,18 @@ pub struct AutoOutcome {
 }
 
 /// A hypothesis before refinement and verification.
-struct Candidate {
-    source: String,
-    pose: Isometry3<f64>,
+pub(crate) struct Candidate {
+    pub(crate) source: String,
+    pub(crate) pose: Isometry3<f64>,
+    /// Refine it by ICP (step 4); a method's own refined answer is kept as it is.
+    pub(crate) refine: bool,
+    /// It was refined before (reported in its hypothesis when `refine` is false).
+    pub(crate) refined: bool,
 }
 
 /// Registers `src` onto `ref_` with both methods and returns the best-verified hypothesis (module
-/// documentation). `options` are the network's (input scale, profiling).
+/// documentation). `options` are the network's (input scale, profiling); `init`, a guess of
+/// `ref_from_src`, is one more hypothesis (source `init`), refined and verified with the others.
 ///
 /// # Errors
 /// When neither method produces an estimate (the error of each is named), or a setting is invalid.
@@ -111,6 +128,7 @@ pub fn register_auto(
     src: &PointCloud,
     options: &NetworkOptions,
     config: &AutoConfig,
+    init: Option<&Isometry3<f64>>,
 ) -> anyhow::Result<AutoOutcome> {
     anyhow::ensure!(
         !config.network_poses.is_empty(),
@@ -175,39 +193,161 @@ pub fn register_auto(
         }
     };
 
+    // FPFH's own estimate is already refined by its pipeline's ICP.
     let mut candidates = vec![Candidate {
         source: "fpfh".into(),
         pose: fpfh_result.ref_from_src,
+        refine: false,
+        refined: fpfh_result.timings_ms.contains_key("icp"),
     }];
     for (choice, result) in config.network_poses.iter().zip(&network_results) {
-        candidates.push(Candidate {
-            source: format!("se3et/{choice}"),
-            pose: result.ref_from_src,
-        });
+        candidates.push(Candidate::to_refine(
+            format!("se3et/{choice}"),
+            result.ref_from_src,
+        ));
     }
 
     // 3. The joint RANSAC over the pooled correspondences.
     if let Some(forward) = &forward {
         match joint_ransac(&clouds, forward, config) {
-            Ok(pose) => candidates.push(Candidate {
-                source: "joint".into(),
-                pose,
-            }),
+            Ok(pose) => candidates.push(Candidate::to_refine("joint".into(), pose)),
             Err(e) => warnings.push(format!("joint RANSAC gave no estimate: {e:#}")),
         }
     }
+    if let Some(guess) = init {
+        candidates.push(Candidate::to_refine("init".into(), *guess));
+    }
     let t = lap("joint", t);
 
-    // 4. Refinement. FPFH's own estimate is already refined by its pipeline's ICP; a
-    // hypothesis next to an earlier one (the estimators often agree) takes that one's result.
+    // 4.–5. Refinement and verification.
+    let (mut hypotheses, best) =
+        refine_and_verify(ref_, src, &clouds, candidates, config, &mut warnings)?;
+    hypotheses[best].chosen = true;
+    lap("verify", t);
+
+    // 6. The answer and its reliability: plausible, and either found by both methods (FPFH
+    // and the network independently) or scored high on its own.
+    let winner = &hypotheses[best];
+    let plausibility = winner.score.plausibility.clone();
+    let found_by = |prefix: &str| {
+        std::iter::once(&winner.source)
+            .chain(&winner.support)
+            .any(|s| s.starts_with(prefix))
+    };
+    let both_methods = found_by("fpfh") && found_by("se3et/");
+    let reliable =
+        plausibility.passed() && (both_methods || winner.score.score >= config.min_reliable_score);
+    if !both_methods && winner.score.score < config.min_reliable_score {
+        warnings.push(format!(
+            "only one method found the answer ({}), and it scores {:.3}, below {:.3}",
+            winner.source, winner.score.score, config.min_reliable_score
+        ));
+    }
+    warnings.extend(plausibility.failures.iter().cloned());
+    let correspondences = if winner.source.starts_with("se3et/") {
+        network_results
+            .first()
+            .and_then(|r| r.correspondences.clone())
+    } else {
+        fpfh_result.correspondences.clone()
+    };
+    let threshold = config.fpfh.distance_threshold_factor * clouds.voxel_size_m;
+    let inlier_ratio = correspondences
+        .as_ref()
+        .map_or(0.0, |c| agreeing_share(c, &winner.ref_from_src, threshold));
+    timings.insert("total".into(), start.elapsed().as_secs_f64() * 1e3);
+    let result = RegistrationResult {
+        ref_from_src: winner.ref_from_src,
+        method: "auto".into(),
+        num_correspondences: correspondences.as_ref().map_or(0, |c| c.ref_points.len()),
+        inlier_ratio,
+        timings_ms: timings,
+        reliable,
+        warnings,
+        fitness: plausibility.fitness,
+        inlier_rmse_m: plausibility.inlier_rmse_m,
+        voxel_size_m: clouds.voxel_size_m,
+        voxel_size_source: fpfh_result.voxel_size_source,
+        scale_factor: 1.0,
+        plausibility: Some(plausibility),
+        correspondences,
+        hypotheses,
+    };
+    Ok(AutoOutcome {
+        result,
+        fpfh: Some(fpfh_result),
+        network: network_results,
+    })
+}
+
+/// Whether two poses are within 1° and half a voxel of each other: ICP from either ends in the
+/// same basin, so one refinement serves both.
+fn same_pose(a: &Isometry3<f64>, b: &Isometry3<f64>, voxel_size_m: f64) -> bool {
+    within(a, b, (1f64.to_radians(), 0.5 * voxel_size_m))
+}
+
+/// Whether `b` is within `(angle in radians, distance)` of `a`: the rotation between them and
+/// the distance between their translations.
+fn within(a: &Isometry3<f64>, b: &Isometry3<f64>, (angle, distance): (f64, f64)) -> bool {
+    let delta = a.inverse() * b;
+    delta.rotation.angle() < angle
+        && (a.translation.vector - b.translation.vector).norm() < distance
+}
+
+/// Step 3: RANSAC over the FPFH matches and the network's top correspondences, at the FPFH
+/// pipeline's threshold and with its checkers.
+fn joint_ransac(
+    clouds: &PreparedClouds,
+    forward: &crate::network::NetworkForward,
+    config: &AutoConfig,
+) -> anyhow::Result<Isometry3<f64>> {
+    let network = forward.top_correspondences(config.joint_network_correspondences);
+    let mut src_corr: Vec<[f32; 3]> = clouds
+        .pairs
+        .iter()
+        .map(|p| clouds.src_points[p[0]])
+        .collect();
+    let mut ref_corr: Vec<[f32; 3]> = clouds
+        .pairs
+        .iter()
+        .map(|p| clouds.ref_points[p[1]])
+        .collect();
+    src_corr.extend(network.src_points);
+    ref_corr.extend(network.ref_points);
+    let ransac = CorrespondenceRansac::new(RansacConfig {
+        distance_threshold_m: config.fpfh.distance_threshold_factor * clouds.voxel_size_m,
+        max_iterations: config.joint_max_iterations,
+        seed: config.fpfh.seed,
+        ..config.fpfh.ransac.clone()
+    })?;
+    Ok(ransac.run_paired(&src_corr, &ref_corr)?.ref_from_src)
+}
+
+/// Steps 4–5: each candidate to refine refined by ICP on the prepared clouds, all verified on the
+/// clouds and given the sources of the others that agree with them; also the index of the best
+/// (plausible first, then the highest score, the earliest on ties).
+pub(crate) fn refine_and_verify(
+    ref_: &PointCloud,
+    src: &PointCloud,
+    clouds: &PreparedClouds,
+    candidates: Vec<Candidate>,
+    config: &AutoConfig,
+    warnings: &mut Vec<String>,
+) -> anyhow::Result<(Vec<Hypothesis>, usize)> {
+    // 4. A hypothesis next to an earlier one (the estimators often agree) takes that one's result.
     let mut refined: Vec<(Isometry3<f64>, bool)> = Vec::with_capacity(candidates.len());
     for (k, c) in candidates.iter().enumerate() {
         let twin = (0..k).find(|&j| same_pose(&candidates[j].pose, &c.pose, clouds.voxel_size_m));
         let outcome = match twin {
             Some(j) => refined[j],
-            None if c.source == "fpfh" => (c.pose, fpfh_result.timings_ms.contains_key("icp")),
-            None => match refine(&clouds, &c.pose, config) {
-                Ok(pose) => (pose, true),
+            None if !c.refine => (c.pose, c.refined),
+            None => match icp_stages(
+                clouds,
+                &c.pose,
+                &config.icp_distance_factors,
+                config.icp_max_iterations,
+            ) {
+                Ok((pose, _)) => (pose, true),
                 Err(e) => {
                     warnings.push(format!(
                         "ICP could not refine the {} hypothesis: {e:#}",
@@ -219,7 +359,6 @@ pub fn register_auto(
         };
         refined.push(outcome);
     }
-    let t = lap("refine", t);
 
     // 5. Verification.
     let verifier = Verifier::new(
@@ -281,140 +420,24 @@ pub fn register_auto(
             pa.cmp(&pb).then(sa.total_cmp(&sb))
         })
         .context("auto: no hypothesis")?;
-    hypotheses[best].chosen = true;
-    lap("verify", t);
-
-    // 6. The answer and its reliability: plausible, and either found by both methods (FPFH
-    // and the network independently) or scored high on its own.
-    let winner = &hypotheses[best];
-    let plausibility = winner.score.plausibility.clone();
-    let found_by = |prefix: &str| {
-        std::iter::once(&winner.source)
-            .chain(&winner.support)
-            .any(|s| s.starts_with(prefix))
-    };
-    let both_methods = found_by("fpfh") && found_by("se3et/");
-    let reliable =
-        plausibility.passed() && (both_methods || winner.score.score >= config.min_reliable_score);
-    if !both_methods && winner.score.score < config.min_reliable_score {
-        warnings.push(format!(
-            "only one method found the answer ({}), and it scores {:.3}, below {:.3}",
-            winner.source, winner.score.score, config.min_reliable_score
-        ));
-    }
-    warnings.extend(plausibility.failures.iter().cloned());
-    let correspondences = if winner.source.starts_with("se3et/") {
-        network_results
-            .first()
-            .and_then(|r| r.correspondences.clone())
-    } else {
-        fpfh_result.correspondences.clone()
-    };
-    // The share of those correspondences that agree with the answer at the FPFH threshold.
-    let threshold = config.fpfh.distance_threshold_factor * clouds.voxel_size_m;
-    let inlier_ratio = correspondences.as_ref().map_or(0.0, |c| {
-        let agree = c
-            .ref_points
-            .iter()
-            .zip(&c.src_points)
-            .filter(|(r, s)| {
-                let moved = se3et_geometry::se3::transform_point(&winner.ref_from_src, s);
-                let d2: f32 = (0..3).map(|i| (moved[i] - r[i]).powi(2)).sum();
-                f64::from(d2.sqrt()) < threshold
-            })
-            .count();
-        agree as f64 / c.ref_points.len().max(1) as f64
-    });
-    timings.insert("total".into(), start.elapsed().as_secs_f64() * 1e3);
-    let result = RegistrationResult {
-        ref_from_src: winner.ref_from_src,
-        method: "auto".into(),
-        num_correspondences: correspondences.as_ref().map_or(0, |c| c.ref_points.len()),
-        inlier_ratio,
-        timings_ms: timings,
-        reliable,
-        warnings,
-        fitness: plausibility.fitness,
-        inlier_rmse_m: plausibility.inlier_rmse_m,
-        voxel_size_m: clouds.voxel_size_m,
-        voxel_size_source: fpfh_result.voxel_size_source,
-        scale_factor: 1.0,
-        plausibility: Some(plausibility),
-        correspondences,
-        hypotheses,
-    };
-    Ok(AutoOutcome {
-        result,
-        fpfh: Some(fpfh_result),
-        network: network_results,
-    })
+    Ok((hypotheses, best))
 }
 
-/// Whether two poses are within 1° and half a voxel of each other: ICP from either ends in the
-/// same basin, so one refinement serves both.
-fn same_pose(a: &Isometry3<f64>, b: &Isometry3<f64>, voxel_size_m: f64) -> bool {
-    within(a, b, (1f64.to_radians(), 0.5 * voxel_size_m))
-}
-
-/// Whether `b` is within `(angle in radians, distance)` of `a`: the rotation between them and
-/// the distance between their translations.
-fn within(a: &Isometry3<f64>, b: &Isometry3<f64>, (angle, distance): (f64, f64)) -> bool {
-    let delta = a.inverse() * b;
-    delta.rotation.angle() < angle
-        && (a.translation.vector - b.translation.vector).norm() < distance
-}
-
-/// Step 3: RANSAC over the FPFH matches and the network's top correspondences, at the FPFH
-/// pipeline's threshold and with its checkers.
-fn joint_ransac(
-    clouds: &FpfhClouds,
-    forward: &crate::network::NetworkForward,
-    config: &AutoConfig,
-) -> anyhow::Result<Isometry3<f64>> {
-    let network = forward.top_correspondences(config.joint_network_correspondences);
-    let mut src_corr: Vec<[f32; 3]> = clouds
-        .pairs
+/// The share of `correspondences` that `ref_from_src` maps within `threshold` metres.
+pub(crate) fn agreeing_share(
+    correspondences: &CorrespondencePoints,
+    ref_from_src: &Isometry3<f64>,
+    threshold: f64,
+) -> f64 {
+    let agree = correspondences
+        .ref_points
         .iter()
-        .map(|p| clouds.src_points[p[0]])
-        .collect();
-    let mut ref_corr: Vec<[f32; 3]> = clouds
-        .pairs
-        .iter()
-        .map(|p| clouds.ref_points[p[1]])
-        .collect();
-    src_corr.extend(network.src_points);
-    ref_corr.extend(network.ref_points);
-    let ransac = CorrespondenceRansac::new(RansacConfig {
-        distance_threshold_m: config.fpfh.distance_threshold_factor * clouds.voxel_size_m,
-        max_iterations: config.joint_max_iterations,
-        seed: config.fpfh.seed,
-        ..config.fpfh.ransac.clone()
-    })?;
-    Ok(ransac.run_paired(&src_corr, &ref_corr)?.ref_from_src)
-}
-
-/// Step 4: point-to-plane ICP on the FPFH clouds at each of `icp_distance_factors` in turn.
-fn refine(
-    clouds: &FpfhClouds,
-    init: &Isometry3<f64>,
-    config: &AutoConfig,
-) -> anyhow::Result<Isometry3<f64>> {
-    let mut pose = *init;
-    for &factor in &config.icp_distance_factors {
-        let icp = Icp::new(IcpConfig {
-            max_correspondence_distance_m: factor * clouds.voxel_size_m,
-            max_iterations: config.icp_max_iterations,
-            method: IcpMethod::PointToPlane,
-            ..IcpConfig::default()
-        })?;
-        pose = icp
-            .run(
-                &clouds.src_points,
-                &clouds.ref_points,
-                Some(&clouds.ref_normals),
-                &pose,
-            )?
-            .ref_from_src;
-    }
-    Ok(pose)
+        .zip(&correspondences.src_points)
+        .filter(|(r, s)| {
+            let moved = se3et_geometry::se3::transform_point(ref_from_src, s);
+            let d2: f32 = (0..3).map(|i| (moved[i] - r[i]).powi(2)).sum();
+            f64::from(d2.sqrt()) < threshold
+        })
+        .count();
+    agree as f64 / correspondences.ref_points.len().max(1) as f64
 }

@@ -13,6 +13,8 @@ pub mod adapt;
 #[cfg(feature = "network")]
 pub mod auto;
 #[cfg(feature = "network")]
+pub mod guess;
+#[cfg(feature = "network")]
 pub mod models;
 #[cfg(feature = "network")]
 pub mod network;

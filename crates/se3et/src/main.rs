@@ -29,6 +29,8 @@ enum Command {
     Downsample(commands::downsample::Args),
     /// Register two point clouds and print `ref_from_src`.
     Register(commands::register::Args),
+    /// Refine a guess of `ref_from_src` by ICP alone (no global search).
+    Refine(commands::refine::Args),
     /// Evaluate registration over a benchmark's pairs.
     Eval(commands::eval::Args),
     /// Generate synthetic scan pairs with ground truth.
@@ -64,6 +66,7 @@ fn main() -> std::process::ExitCode {
         Command::Convert(args) => commands::convert::run(args),
         Command::Downsample(args) => commands::downsample::run(args),
         Command::Register(args) => commands::register::run(args),
+        Command::Refine(args) => commands::refine::run(args),
         Command::Eval(args) => commands::eval::run(args),
         Command::Synth(args) => commands::synth::run(args),
         Command::Equivariance(args) => commands::equivariance::run(args),

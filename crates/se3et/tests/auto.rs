@@ -91,7 +91,7 @@ fn auto_is_right_at_least_as_often_as_either_method_on_the_real_shared_pairs() {
                 .unwrap()
         };
         let (ref_, src) = (load(pair.ref_id), load(pair.src_id));
-        let outcome = register_auto(&network, &ref_, &src, &shipped(), &config).unwrap();
+        let outcome = register_auto(&network, &ref_, &src, &shipped(), &config, None).unwrap();
         check_record(&outcome, &config);
         let gt = &pair.ref_from_src;
         let ok_fpfh = success(&outcome.fpfh.as_ref().unwrap().ref_from_src, gt);

@@ -546,7 +546,7 @@ fn run_trial(
     let poses = (!args.poses.is_empty()).then_some(args.poses.as_slice());
     let outcomes = args
         .method
-        .register_labelled(prepared, &ref_moved, &src_moved, seed, poses);
+        .register_labelled(prepared, &ref_moved, &src_moved, seed, poses, None);
     let blank = TrialRecord {
         benchmark: label_of(pair, args),
         scene: pair.scene.clone(),

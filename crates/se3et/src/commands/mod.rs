@@ -8,6 +8,7 @@ pub mod eval;
 pub mod eval_table;
 pub mod info;
 pub mod models;
+pub mod refine;
 pub mod register;
 pub mod report;
 pub mod synth;

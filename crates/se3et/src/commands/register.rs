@@ -77,7 +77,9 @@ impl MethodArgs {
         }
     }
 
-    /// Registers `src` onto `ref_` with the selected method; `seed` overrides `--seed`.
+    /// Registers `src` onto `ref_` with the selected method; `seed` overrides `--seed`. A guess
+    /// `init` of `ref_from_src` is one more hypothesis of `auto`; for the other methods it
+    /// competes with their answer on the clouds ([`se3et::guess::with_guess`]).
     ///
     /// # Errors
     /// When the method fails or is not available.
@@ -86,9 +88,26 @@ impl MethodArgs {
         ref_: &PointCloud,
         src: &PointCloud,
         seed: u64,
+        init: Option<&Isometry3<f64>>,
     ) -> anyhow::Result<RegistrationResult> {
-        let mut results = self.register_labelled(&Prepared::Nothing, ref_, src, seed, None)?;
-        results.remove(0).1.map_err(anyhow::Error::msg)
+        let mut results =
+            self.register_labelled(&Prepared::Nothing, ref_, src, seed, None, init)?;
+        let answer = results.remove(0).1.map_err(anyhow::Error::msg)?;
+        match init {
+            None => Ok(answer),
+            Some(_) if self.method == MethodArg::Auto => Ok(answer),
+            #[cfg(feature = "network")]
+            Some(guess) => {
+                let mut config = self.auto_config();
+                config.fpfh.seed = seed;
+                se3et::guess::with_guess(ref_, src, answer, guess, &config)
+            }
+            #[cfg(not(feature = "network"))]
+            Some(_) => anyhow::bail!(
+                "this build of se3et has no network, whose verification --init uses: rebuild \
+                 with the default `network` feature, or refine the guess alone with `se3et refine`"
+            ),
+        }
     }
 
     /// The labels of [`Self::register_labelled`]'s results, in order: `None` for a method's
@@ -123,7 +142,8 @@ impl MethodArgs {
     }
 
     /// [`Self::register_poses`] with one labelled outcome per entry of [`Self::labels`]; for
-    /// `auto`, a component that failed while the answer did not is an `Err` of its own.
+    /// `auto`, a component that failed while the answer did not is an `Err` of its own, and
+    /// `init` (a guess of `ref_from_src`) one more hypothesis.
     ///
     /// # Errors
     /// When the method fails as a whole.
@@ -134,6 +154,7 @@ impl MethodArgs {
         src: &PointCloud,
         seed: u64,
         poses: Option<&[PoseChoice]>,
+        init: Option<&Isometry3<f64>>,
     ) -> anyhow::Result<Labelled> {
         let labels = self.labels(poses);
         if self.method != MethodArg::Auto {
@@ -164,6 +185,7 @@ impl MethodArgs {
                 src,
                 &self.network_options(self.seed),
                 &config,
+                init,
             )?;
             let failed = |what: &str| {
                 Err(format!(
@@ -181,6 +203,8 @@ impl MethodArgs {
             );
             Ok(labels.into_iter().zip(outcomes).collect())
         }
+        #[cfg(not(feature = "network"))]
+        let _ = init;
         #[cfg(not(feature = "network"))]
         anyhow::bail!(
             "this build of se3et has no network, which --method auto needs: rebuild with the \
@@ -295,6 +319,18 @@ pub struct Args {
     /// Method flags.
     #[command(flatten)]
     pub method: MethodArgs,
+    /// A guess of `ref_from_src` as a 4x4 text file (4 rows of 4 numbers): refined by ICP and
+    /// verified against the method's hypotheses; it is returned only when it verifies better.
+    #[arg(long, value_name = "FILE")]
+    pub init: Option<PathBuf>,
+    /// What to write and print.
+    #[command(flatten)]
+    pub outputs: Outputs,
+}
+
+/// The outputs of `register` and `refine`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct Outputs {
     /// Write the result as JSON (ref_from_src rows, method, correspondences, timings, ...).
     #[arg(long)]
     pub json: Option<PathBuf>,
@@ -343,7 +379,15 @@ pub fn read_matrix_file(path: &Path) -> anyhow::Result<Isometry3<f64>> {
 /// # Errors
 /// When the file cannot be read or parsed.
 pub fn read_cloud(path: &Path) -> anyhow::Result<PointCloud> {
-    se3et::read_cloud(path).with_context(|| format!("cannot read cloud {}", path.display()))
+    se3et::read_cloud(path).map_err(|e| {
+        // The readers' errors name the file already; say it once.
+        let shown = path.display().to_string();
+        if e.to_string().contains(&shown) {
+            anyhow::Error::from(e).context("cannot read cloud")
+        } else {
+            anyhow::Error::from(e).context(format!("cannot read cloud {shown}"))
+        }
+    })
 }
 
 /// `cloud` with points (and normals) moved by `t`.
@@ -397,10 +441,16 @@ pub fn summary_line(result: &RegistrationResult) -> String {
 pub fn run(args: Args) -> anyhow::Result<()> {
     let ref_cloud = read_cloud(&args.ref_path)?;
     let src_cloud = read_cloud(&args.src_path)?;
-    let gt = args.gt.as_deref().map(read_matrix_file).transpose()?;
+    let gt = args
+        .outputs
+        .gt
+        .as_deref()
+        .map(read_matrix_file)
+        .transpose()?;
+    let init = args.init.as_deref().map(read_matrix_file).transpose()?;
     let result = args
         .method
-        .register(&ref_cloud, &src_cloud, args.method.seed)
+        .register(&ref_cloud, &src_cloud, args.method.seed, init.as_ref())
         .with_context(|| {
             format!(
                 "registering {} onto {}",
@@ -408,7 +458,21 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 args.ref_path.display()
             )
         })?;
+    let clouds = [(&args.ref_path, &ref_cloud), (&args.src_path, &src_cloud)];
+    report(&result, clouds, gt.as_ref(), &args.outputs)
+}
 
+/// Prints `result` (the matrix, a summary, the hypotheses, the warnings, the errors against
+/// `gt`) and writes the outputs; `clouds` are the ref and src files and clouds.
+///
+/// # Errors
+/// When an output cannot be written.
+pub fn report(
+    result: &RegistrationResult,
+    [(ref_path, ref_cloud), (src_path, src_cloud)]: [(&PathBuf, &PointCloud); 2],
+    gt: Option<&Isometry3<f64>>,
+    outputs: &Outputs,
+) -> anyhow::Result<()> {
     let mut out = std::io::stdout().lock();
     writeln!(out, "ref_from_src (p_ref = T p_src):")?;
     for row in se3et::registration::pipeline::matrix_rows(&result.ref_from_src) {
@@ -418,7 +482,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             row[0], row[1], row[2], row[3]
         )?;
     }
-    writeln!(out, "{}", summary_line(&result))?;
+    writeln!(out, "{}", summary_line(result))?;
     if let Some(chosen) = result.hypotheses.iter().find(|h| h.chosen) {
         writeln!(
             out,
@@ -449,8 +513,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     for w in &result.warnings {
         writeln!(out, "warning: {w}")?;
     }
-    let mut json = serde_json::to_value(&result)?;
-    if let Some(gt) = &gt {
+    let mut json = serde_json::to_value(result)?;
+    if let Some(gt) = gt {
         let (rre, rte) = (
             rre_deg(&result.ref_from_src, gt),
             rte_m(&result.ref_from_src, gt),
@@ -462,19 +526,19 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         json["rre_deg"] = rre.into();
         json["rte_m"] = rte.into();
     }
-    if let Some(path) = &args.json {
-        json["ref"] = args.ref_path.display().to_string().into();
-        json["src"] = args.src_path.display().to_string().into();
+    if let Some(path) = &outputs.json {
+        json["ref"] = ref_path.display().to_string().into();
+        json["src"] = src_path.display().to_string().into();
         std::fs::write(path, serde_json::to_string_pretty(&json)? + "\n")
             .with_context(|| format!("cannot write {}", path.display()))?;
     }
-    if let Some(path) = &args.output_aligned {
-        se3et::cloud::io::write(path, &transform_cloud(&src_cloud, &result.ref_from_src))
+    if let Some(path) = &outputs.output_aligned {
+        se3et::cloud::io::write(path, &transform_cloud(src_cloud, &result.ref_from_src))
             .with_context(|| format!("cannot write {}", path.display()))?;
     }
-    if let Some(path) = &args.render {
+    if let Some(path) = &outputs.render {
         let config = se3et::render::RenderConfig {
-            correspondences: !args.render_no_correspondences,
+            correspondences: !outputs.render_no_correspondences,
             ..se3et::render::RenderConfig::default()
         };
         se3et::render::render_registration(
