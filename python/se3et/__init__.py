@@ -17,7 +17,9 @@ from __future__ import annotations
 
 import json
 import os
-from typing import Any, Dict, List, Optional, Union
+import sys
+import time
+from typing import Any, Callable, Dict, List, Optional, Union
 
 import numpy as np
 
@@ -45,6 +47,7 @@ __all__ = [
     "RegistrationResult",
     "Se3etError",
     "WeightsError",
+    "default_options",
     "evaluate",
     "get_num_threads",
     "models",
@@ -61,6 +64,30 @@ __all__ = [
 __version__ = "0.1.0"
 
 CloudLike = Union[np.ndarray, "os.PathLike[str]", str, Any]
+Progress = Union[None, bool, Callable[[int, int], Any]]
+
+
+def _progress(progress: Progress, total: int, what: str) -> Callable[[int], None]:
+    """A function of the number of items done: ``progress(done, total)`` when it is callable, a
+    line on stderr with the time so far and an ETA when it is True (or None and stderr is a
+    terminal), nothing otherwise."""
+    if callable(progress):
+        return lambda done: progress(done, total)
+    if progress is None:
+        progress = sys.stderr.isatty()
+    if not progress or total == 0:
+        return lambda done: None
+    start = time.monotonic()
+
+    def draw(done: int) -> None:
+        elapsed = time.monotonic() - start
+        eta = f"{elapsed / done * (total - done):.0f} s" if done else "?"
+        sys.stderr.write(f"\r{what}: {done}/{total} pairs, {elapsed:.0f} s, ETA {eta}  ")
+        if done == total:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+    return draw
 
 
 def _cloud(cloud: CloudLike) -> Any:
@@ -197,6 +224,7 @@ def evaluate(
     *,
     limit: Optional[int] = None,
     model: Optional["Model"] = None,
+    progress: Progress = None,
     **options: Any,
 ) -> List[Dict[str, Any]]:
     """Registers every pair of a table (a pairs CSV path or ``read_pairs`` dicts) and scores it
@@ -208,17 +236,30 @@ def evaluate(
     Fragments are ``<fragments>/<scene>/cloud_bin_<id>.{npy,ply,pcd,pth}``. ``method`` defaults
     to ``"fpfh"``, or to ``"se3et"`` with ``model`` (a loaded ``Model``), with which ``"se3et"``
     and ``"auto"`` run without reloading the network per pair.
+
+    ``progress``: a callable given ``(done, total)`` after each pair, or True for a progress line
+    on stderr; by default the line is drawn when stderr is a terminal.
     """
     pairs = read_pairs(pairs_csv) if isinstance(pairs_csv, (str, os.PathLike)) else list(pairs_csv)
     if limit is not None:
         pairs = pairs[:limit]
     root = os.fspath(fragments)
     encoded = _options(options)
-    if model is not None:
-        name = method or "se3et"
-        return [json.loads(model._model.evaluate_pair(root, json.dumps(p), name, encoded)) for p in pairs]
-    name = method or "fpfh"
-    return [json.loads(_se3et.evaluate_pair(root, json.dumps(p), name, encoded)) for p in pairs]
+    name = method or ("fpfh" if model is None else "se3et")
+    run = _se3et.evaluate_pair if model is None else model._model.evaluate_pair
+    tick = _progress(progress, len(pairs), "se3et.evaluate")
+    records = []
+    for pair in pairs:
+        records.append(json.loads(run(root, json.dumps(pair), name, encoded)))
+        tick(len(records))
+    return records
+
+
+def default_options(method: str = "auto") -> Dict[str, Any]:
+    """The options of ``method`` (``"auto"``, ``"fpfh"``, ``"se3et"`` or ``"refine"``) with their
+    defaults, as ``register`` / ``refine`` take them (nested dicts such as ``ransac`` and
+    ``verify`` included). Unknown options, nested ones too, raise ``ConfigError``."""
+    return json.loads(_se3et.default_options(method))
 
 
 def models() -> List[Dict[str, Any]]:

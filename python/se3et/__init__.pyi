@@ -1,7 +1,7 @@
 """Type stubs of the se3et package."""
 
 import os
-from typing import Any, Dict, List, Optional, Tuple, Union
+from typing import Any, Callable, Dict, List, Optional, Tuple, Union
 
 import numpy as np
 import numpy.typing as npt
@@ -42,6 +42,7 @@ def refine(
     target: Optional[CloudLike] = None,
     **options: Any,
 ) -> RegistrationResult: ...
+def default_options(method: str = "auto") -> Dict[str, Any]: ...
 def read_cloud(path: PathLike) -> npt.NDArray[np.float32]: ...
 def write_cloud(path: PathLike, points: CloudLike) -> None: ...
 def voxel_downsample(points: CloudLike, voxel_size: float, mode: str = "nearest") -> npt.NDArray[np.float32]: ...
@@ -53,6 +54,7 @@ def evaluate(
     *,
     limit: Optional[int] = None,
     model: Optional[Model] = None,
+    progress: Union[None, bool, Callable[[int, int], Any]] = None,
     **options: Any,
 ) -> List[Dict[str, Any]]: ...
 def rre_rte(estimate: npt.ArrayLike, gt: npt.ArrayLike) -> Tuple[float, float]: ...

@@ -19,7 +19,8 @@ shared file system, or the same copy on each node).
 from __future__ import annotations
 
 import os
-from typing import Any, Dict, Iterable, List, Optional, Union
+import re
+from typing import Any, Callable, Dict, Iterable, List, Optional, Union
 
 import ray
 
@@ -72,13 +73,15 @@ def register_pairs(
     num_workers: int = 2,
     num_cpus_per_worker: float = 1.0,
     num_threads: int = 0,
+    progress: Union[None, bool, Callable[[int, int], Any]] = None,
     **options: Any,
 ) -> List[Dict[str, Any]]:
     """Registers every pair of ``pairs`` (a pairs CSV or ``se3et.read_pairs`` dicts) on the
     connected Ray cluster (``ray.init`` is called with no arguments when it is not connected)
     with ``num_workers`` actors of ``num_cpus_per_worker`` CPUs, each with a
     ``num_threads``-thread pool (0: as many as the node's cores). Returns the records in table
-    order, as ``se3et.evaluate`` returns them, plus ``index`` and ``worker_pid``."""
+    order, as ``se3et.evaluate`` returns them, plus ``index`` and ``worker_pid``. ``progress``
+    as in ``se3et.evaluate``: pairs are counted on the driver as they finish."""
     table = se3et.read_pairs(pairs) if isinstance(pairs, (str, os.PathLike)) else list(pairs)
     if not ray.is_initialized():
         ray.init()
@@ -89,13 +92,25 @@ def register_pairs(
     ]
     # Round-robin submission: each actor runs its pairs one after another, all actors at once.
     futures = [workers[i % len(workers)].run.remote(i, pair) for i, pair in enumerate(table)]
-    records: List[Dict[str, Any]] = []
-    for i, (pair, future) in enumerate(zip(table, futures)):
-        try:
-            records.append(ray.get(future))
-        except ray.exceptions.RayError as error:  # the actor died or could not start
-            records.append(dict(pair, index=i, error=str(error), error_type="WorkerDied"))
+    index = {future: i for i, future in enumerate(futures)}
+    done: Dict[int, Dict[str, Any]] = {}
+    tick = se3et._progress(progress, len(futures), "se3et.ray")
+    waiting = list(futures)
+    while waiting:
+        ready, waiting = ray.wait(waiting, num_returns=1)
+        for future in ready:
+            i = index[future]
+            try:
+                done[i] = ray.get(future)
+            except ray.exceptions.RayError as error:  # the actor died or could not start
+                done[i] = dict(table[i], index=i, error=_plain(str(error)), error_type="WorkerDied")
+        tick(len(done))
     for worker in workers:
         ray.kill(worker)
-    return records
+    return [done[i] for i in range(len(futures))]
+
+
+def _plain(text: str) -> str:
+    """Ray's error text without its terminal colour codes."""
+    return re.sub(r"\x1b\[[0-9;]*m", "", text)
 

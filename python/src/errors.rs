@@ -65,6 +65,20 @@ fn cloud_error_kind(error: &CloudError) -> &'static str {
     }
 }
 
+/// The exception class of a classical pipeline's error.
+fn registration_error_kind(error: &RegistrationError) -> &'static str {
+    match error {
+        RegistrationError::Io { .. } => "IoError",
+        RegistrationError::Parse { .. } => "FormatError",
+        RegistrationError::InvalidConfig { .. } => "ConfigError",
+        RegistrationError::TooFewPoints { .. }
+        | RegistrationError::NonFinite { .. }
+        | RegistrationError::EmptyInput { .. }
+        | RegistrationError::LengthMismatch { .. } => "InvalidInputError",
+        _ => "RegistrationFailed",
+    }
+}
+
 pub(crate) fn classify(error: &anyhow::Error) -> &'static str {
     for cause in error.chain() {
         if let Some(e) = cause.downcast_ref::<BindingError>() {
@@ -87,15 +101,13 @@ pub(crate) fn classify(error: &anyhow::Error) -> &'static str {
             };
         }
         if let Some(e) = cause.downcast_ref::<RegistrationError>() {
+            return registration_error_kind(e);
+        }
+        // The facade's error is transparent: its `source()` skips the error it wraps.
+        if let Some(e) = cause.downcast_ref::<se3et::Error>() {
             return match e {
-                RegistrationError::Io { .. } => "IoError",
-                RegistrationError::Parse { .. } => "FormatError",
-                RegistrationError::InvalidConfig { .. } => "ConfigError",
-                RegistrationError::TooFewPoints { .. }
-                | RegistrationError::NonFinite { .. }
-                | RegistrationError::EmptyInput { .. }
-                | RegistrationError::LengthMismatch { .. } => "InvalidInputError",
-                _ => "RegistrationFailed",
+                se3et::Error::Registration(inner) => registration_error_kind(inner),
+                se3et::Error::MethodUnavailable { .. } => "ConfigError",
             };
         }
         if let Some(e) = cause.downcast_ref::<DataError>() {

@@ -392,6 +392,14 @@ fn result_with_clouds(
     }
 }
 
+/// The options of `method` with their defaults, as a JSON object.
+#[pyfunction]
+fn default_options(method: &str) -> PyResult<String> {
+    options::default_options(method)
+        .map(|v| v.to_string())
+        .map_err(to_py_err)
+}
+
 /// Registers `src` onto `ref`: `method` is "auto", "fpfh" or "se3et", `options_json` a JSON
 /// object of the method's options, `init` an optional 4x4 guess of `ref_from_src`.
 #[pyfunction]
@@ -782,6 +790,8 @@ impl Model {
 /// The native module.
 #[pymodule]
 fn _se3et(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    // The library's warnings go to Python's `logging` (loggers `se3et`, `se3et_registration`, ...).
+    pyo3_log::init();
     let py = m.py();
     m.add("Se3etError", py.get_type::<Se3etError>())?;
     m.add("IoError", py.get_type::<IoError>())?;
@@ -794,6 +804,7 @@ fn _se3et(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Model>()?;
     m.add_function(wrap_pyfunction!(register, m)?)?;
     m.add_function(wrap_pyfunction!(refine, m)?)?;
+    m.add_function(wrap_pyfunction!(default_options, m)?)?;
     m.add_function(wrap_pyfunction!(read_cloud, m)?)?;
     m.add_function(wrap_pyfunction!(write_cloud, m)?)?;
     m.add_function(wrap_pyfunction!(voxel_downsample, m)?)?;

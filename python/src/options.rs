@@ -9,16 +9,26 @@ use se3et::{FpfhPipelineConfig, InputScale};
 
 use crate::errors::BindingError;
 
-/// Keys of `json` (an options object) that `template` (a serialised config) lacks.
+/// Keys of `json` (an options object) that `template` (a serialised config) lacks, nested ones
+/// as `outer.inner`: serde ignores unknown fields of a config with defaults, so a misspelt
+/// `ransac={"max_iter": 10}` would be dropped silently.
 fn unknown_keys(json: &serde_json::Value, template: &serde_json::Value) -> Vec<String> {
-    match (json, template) {
-        (serde_json::Value::Object(given), serde_json::Value::Object(known)) => given
-            .keys()
-            .filter(|k| !known.contains_key(*k))
-            .cloned()
-            .collect(),
-        _ => Vec::new(),
+    let (serde_json::Value::Object(given), serde_json::Value::Object(known)) = (json, template)
+    else {
+        return Vec::new();
+    };
+    let mut unknown = Vec::new();
+    for (key, value) in given {
+        match known.get(key) {
+            None => unknown.push(key.clone()),
+            Some(inner) => unknown.extend(
+                unknown_keys(value, inner)
+                    .into_iter()
+                    .map(|k| format!("{key}.{k}")),
+            ),
+        }
     }
+    unknown
 }
 
 /// The option keys of the network (methods "se3et" and "auto").
@@ -139,6 +149,12 @@ impl MethodOptions {
                         unknown.push(key);
                     }
                 }
+                let (auto, fpfh) = (
+                    serde_json::Value::Object(auto),
+                    serde_json::Value::Object(fpfh),
+                );
+                unknown.extend(unknown_keys(&auto, &auto_template));
+                unknown.extend(unknown_keys(&fpfh, &fpfh_template));
                 if !unknown.is_empty() {
                     return Err(BindingError::config(format!(
                         "unknown auto option(s) {unknown:?}; the options are the network's \
@@ -152,9 +168,8 @@ impl MethodOptions {
                             .map(|o| o.keys().collect::<Vec<_>>())
                     )));
                 }
-                let mut config: AutoConfig =
-                    serde_json::from_value(serde_json::Value::Object(auto))?;
-                config.fpfh = serde_json::from_value(serde_json::Value::Object(fpfh))?;
+                let mut config: AutoConfig = serde_json::from_value(auto)?;
+                config.fpfh = serde_json::from_value(fpfh)?;
                 Ok(Self::Auto(Box::new(config), network))
             }
             other => Err(BindingError::config(format!(
@@ -209,4 +224,47 @@ pub(crate) fn refine_config(options_json: &str) -> anyhow::Result<RefineConfig> 
         )));
     }
     Ok(serde_json::from_value(json)?)
+}
+
+/// The options of `method` ("auto", "fpfh", "se3et" or "refine") with their defaults, as the
+/// flat object `register` / `refine` take.
+pub(crate) fn default_options(method: &str) -> anyhow::Result<serde_json::Value> {
+    let network = || {
+        serde_json::json!({
+            "model": se3et::models::DEFAULT_MODEL,
+            "config": null,
+            "weights": null,
+            "random_init": false,
+            "seed": 0,
+            "profile": false,
+            "scale": "auto",
+        })
+    };
+    let merged = |parts: &[serde_json::Value]| {
+        let mut all = serde_json::Map::new();
+        for part in parts {
+            if let serde_json::Value::Object(fields) = part {
+                all.extend(fields.clone());
+            }
+        }
+        serde_json::Value::Object(all)
+    };
+    Ok(match method {
+        "fpfh" => serde_json::to_value(FpfhPipelineConfig::default())?,
+        "se3et" => network(),
+        "refine" => serde_json::to_value(RefineConfig::default())?,
+        "auto" => {
+            let mut auto = serde_json::to_value(AutoConfig::default())?;
+            if let serde_json::Value::Object(fields) = &mut auto {
+                fields.remove("fpfh");
+            }
+            let fpfh = serde_json::to_value(FpfhPipelineConfig::default())?;
+            merged(&[fpfh, auto, network()])
+        }
+        other => {
+            return Err(BindingError::config(format!(
+                "unknown method {other:?}: expected 'auto', 'fpfh', 'se3et' or 'refine'"
+            )));
+        }
+    })
 }

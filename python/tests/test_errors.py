@@ -64,6 +64,21 @@ def test_bad_options_raise_config_errors(cloud):
         se3et.register(cloud, cloud, method="icp")
     with pytest.raises(se3et.ConfigError):
         se3et.register(cloud, cloud, voxel_size="big")
+    with pytest.raises(se3et.ConfigError, match=r'unknown fpfh option\(s\) \["ransac.max_iter"\]'):
+        se3et.register(cloud, cloud, method="fpfh", ransac={"max_iter": 10})
+    with pytest.raises(se3et.ConfigError, match=r'unknown auto option\(s\) \["verify.sample"\]'):
+        se3et.register(cloud, cloud, verify={"sample": 10})
+    # Every default option is accepted as it is, and names what the errors above refer to.
+    for method in ("fpfh", "auto"):
+        defaults = se3et.default_options(method)
+        assert "max_iterations" in defaults["ransac"] and defaults["voxel_size"] == "auto"
+    se3et.register(cloud, cloud, method="fpfh", **se3et.default_options("fpfh"))
+    assert "verify" in se3et.default_options("auto") and "model" in se3et.default_options("auto")
+    assert se3et.default_options("refine")["icp_distance_factors"] == [1.5, 0.4]
+    with pytest.raises(se3et.ConfigError, match="unknown method"):
+        se3et.default_options("ransac")
+    with pytest.raises(se3et.ConfigError, match="voxel_size must be finite and > 0"):
+        se3et.register(cloud, cloud, method="fpfh", voxel_size=-1)
     with pytest.raises(se3et.ConfigError, match="voxel mode"):
         se3et.voxel_downsample(cloud, 0.1, mode="median")
     with pytest.raises(se3et.InvalidInputError, match="voxel size"):
@@ -74,10 +89,16 @@ def test_bad_options_raise_config_errors(cloud):
         se3et.register(cloud, cloud, method="se3et", weights="w.safetensors", random_init=True)
 
 
-def test_too_few_points_is_a_typed_error_not_a_crash():
+def test_too_few_points_is_a_typed_error_not_a_crash(cloud):
     tiny = np.zeros((2, 3), np.float32)
     with pytest.raises(se3et.Se3etError):
         se3et.register(tiny, tiny)
+    # Fewer points than a reliable answer needs inliers: an error, not an unreliable identity.
+    five = np.random.default_rng(1).uniform(-1, 1, size=(5, 3)).astype(np.float32)
+    with pytest.raises(se3et.InvalidInputError, match="has 5 points, need at least 12"):
+        se3et.register(five, cloud, method="fpfh")
+    with pytest.raises(se3et.InvalidInputError, match="has 5 points"):
+        se3et.refine(cloud, five, np.eye(4))
 
 
 def write_safetensors(path, tensors):

@@ -33,11 +33,13 @@ def test_ray_cluster_reproduces_the_sequential_run_and_isolates_failures(sequent
     broken = dict(pairs[0], ref_id=9999)  # no such fragment
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
+        calls = []
         records = se3et_ray.register_pairs(pairs[:7] + [broken] + pairs[7:], samples / "fragments", num_workers=2,
-                                           num_threads=1, seed=0)
+                                           num_threads=1, seed=0, progress=lambda done, total: calls.append((done, total)))
     finally:
         ray.shutdown()
     assert len(records) == 16
+    assert calls == [(k, 16) for k in range(1, 17)]  # one tick per finished pair, on the driver
     failed = records.pop(7)
     assert failed["error_type"] == "IoError" and "cloud_bin_9999" in failed["error"]
     assert len({r["worker_pid"] for r in records}) == 2

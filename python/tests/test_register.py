@@ -1,6 +1,8 @@
 """se3et.register and the cloud helpers against their second answers: the ground truth of the
 demo pair, the CLI's JSON on the same pair, and the same input in other dtypes and layouts."""
 
+import logging
+
 import numpy as np
 import pytest
 
@@ -97,3 +99,27 @@ def test_render_writes_a_png_of_four_panels(demo_result, tmp_path):
     data = path.read_bytes()
     assert data[1:4] == b"PNG"
     assert int.from_bytes(data[16:20], "big") == 200 and int.from_bytes(data[20:24], "big") == 200
+
+
+def test_evaluate_reports_progress_after_each_pair(demo, tmp_path):
+    # The demo pair in the fragments layout evaluate reads: <root>/<scene>/cloud_bin_<id>.npy.
+    scene = tmp_path / "demo"
+    scene.mkdir()
+    np.save(scene / "cloud_bin_0.npy", np.load(DEMO / "ref.npy"))
+    np.save(scene / "cloud_bin_1.npy", np.load(DEMO / "src.npy"))
+    _, _, gt = demo
+    pair = dict(scene="demo", ref_id=0, src_id=1, gt_ref_from_src=gt.tolist(), overlap=None, benchmark=None)
+    calls = []
+    records = se3et.evaluate([pair, pair], tmp_path, "fpfh", progress=lambda done, total: calls.append((done, total)))
+    assert calls == [(1, 2), (2, 2)]
+    assert [r["success"] for r in records] == [True, True] and records[0]["error"] is None
+
+
+def test_the_library_warnings_reach_python_logging(demo, caplog):
+    ref, src, _ = demo
+    with caplog.at_level(logging.WARNING):
+        result = se3et.register(ref, src, method="fpfh", seed=0, ransac={"max_iterations": 1, "confidence": None})
+    logged = [r for r in caplog.records if r.name.startswith("se3et") and r.levelno == logging.WARNING]
+    assert any("RANSAC found" in r.getMessage() for r in logged), [r.getMessage() for r in caplog.records]
+    # The same words as the result's own warnings.
+    assert any("RANSAC found" in w for w in result.warnings)

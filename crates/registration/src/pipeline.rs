@@ -56,8 +56,9 @@ pub struct RegistrationResult {
     pub fitness: f64,
     /// RMSE of those nearest-neighbour distances, metres (Open3D's `inlier_rmse`).
     pub inlier_rmse_m: f64,
-    /// The voxel size the method worked at, metres in the input's frame (FPFH: its voxel; SE3ET:
-    /// the model's first voxel divided by `scale_factor`).
+    /// The voxel size the method worked at, in the input's units (metres for metric clouds, as
+    /// the name says; millimetres for a scan in millimetres) (FPFH: its voxel; SE3ET: the model's
+    /// first voxel divided by `scale_factor`).
     #[serde(default)]
     pub voxel_size_m: f64,
     /// Where `voxel_size_m` came from.
@@ -314,6 +315,7 @@ impl FpfhPipelineConfig {
             normal_radius_factor: self.normal_radius_factor,
             normal_max_nn: self.normal_max_nn,
             normal_orientation: self.normal_orientation,
+            min_input_points: self.reliability.min_inliers,
             min_points: self.ransac.ransac_n,
             min_subsampled_points: self.reliability.min_subsampled_points,
         }
@@ -428,6 +430,9 @@ pub struct CloudPreparation {
     pub normal_max_nn: usize,
     /// Normal orientation.
     pub normal_orientation: NormalOrientation,
+    /// Fewest points an input cloud must have (fewer is an error): no answer on fewer points
+    /// than a reliable one needs inliers can be trusted.
+    pub min_input_points: usize,
     /// Fewest points a subsampled cloud must keep (fewer is an error).
     pub min_points: usize,
     /// Below this many points in a subsampled cloud the voxel is too coarse (a warning, and
@@ -462,8 +467,16 @@ pub(crate) fn prepare(
     preparation: &CloudPreparation,
     clock: &mut Stopwatch,
 ) -> Result<Prepared, RegistrationError> {
-    check_points(&ref_.points, "ref cloud")?;
-    check_points(&src.points, "src cloud")?;
+    for (cloud, what) in [(ref_, "ref cloud"), (src, "src cloud")] {
+        check_points(&cloud.points, what)?;
+        if cloud.points.len() < preparation.min_input_points {
+            return Err(RegistrationError::TooFewPoints {
+                what,
+                got: cloud.points.len(),
+                need: preparation.min_input_points,
+            });
+        }
+    }
     if let VoxelSize::Fixed(m) = preparation.voxel_size
         && !(m.is_finite() && m > 0.0)
     {

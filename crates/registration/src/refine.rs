@@ -23,7 +23,7 @@ use crate::icp::{Icp, IcpConfig, IcpMethod};
 use crate::normals::NormalOrientation;
 use crate::pipeline::{
     CloudPreparation, CorrespondencePoints, Prepared, PreparedClouds, RegistrationResult,
-    Stopwatch, VoxelSize, prepare,
+    ReliabilityConfig, Stopwatch, VoxelSize, prepare,
 };
 use crate::plausibility::{PlausibilityConfig, check_plausibility};
 use crate::scale::AutoVoxelConfig;
@@ -125,6 +125,7 @@ pub fn refine_icp(
         normal_radius_factor: config.normal_radius_factor,
         normal_max_nn: config.normal_max_nn,
         normal_orientation: config.normal_orientation,
+        min_input_points: ReliabilityConfig::default().min_inliers,
         min_points: 3,
         min_subsampled_points: config.min_subsampled_points,
     };

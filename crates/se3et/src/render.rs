@@ -6,7 +6,7 @@
 //! along +z (a 3DMatch fragment's camera axis), the right column after turning the scene 90°
 //! about x (seen from above). The ref cloud is orange, the src cloud blue (Okabe–Ito colours),
 //! each shaded darker with depth; the correspondences, when drawn, join matched points in the
-//! top row, green when they agree with the estimate and red otherwise. The PNG has no text
+//! top row, green when they agree with the estimate and purple otherwise. The PNG has no text
 //! (no font is bundled); [`success_overlap_svg`] makes the evaluation report's plot as SVG,
 //! whose labels the browser draws.
 
@@ -23,8 +23,8 @@ const REF_RGB: (u8, u8, u8) = (230, 159, 0);
 const SRC_RGB: (u8, u8, u8) = (0, 114, 178);
 /// A correspondence that agrees with the estimate (Okabe–Ito bluish green).
 const AGREE_RGB: (u8, u8, u8) = (0, 158, 115);
-/// One that does not (Okabe–Ito vermillion).
-const DISAGREE_RGB: (u8, u8, u8) = (213, 94, 0);
+/// One that does not (Okabe–Ito reddish purple: vermillion read as the ref cloud's orange).
+const DISAGREE_RGB: (u8, u8, u8) = (204, 121, 167);
 
 /// Settings of [`render_registration`].
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -511,6 +511,15 @@ fn run_trial(
     src_cloud: &PointCloud,
     trial: usize,
 ) -> Vec<TrialRecord> {
+    // Warnings of the methods (logged, not returned) say which pair and trial they are about.
+    let _span = tracing::warn_span!(
+        "pair",
+        scene = %pair.scene,
+        ref_id = pair.ref_id,
+        src_id = pair.src_id,
+        trial
+    )
+    .entered();
     let base = args.method.seed;
     let seed = trial_seed(base, &pair.scene, pair.ref_id, pair.src_id, trial, "method");
     let draw = |role| {
