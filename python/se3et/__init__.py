@@ -55,6 +55,8 @@ __all__ = [
     "read_pairs",
     "refine",
     "register",
+    "register_sequence",
+    "SequenceMap",
     "rre_rte",
     "set_num_threads",
     "voxel_downsample",
@@ -192,6 +194,86 @@ def refine(
     ref, src = _pair(ref, src, source, target)
     guess = np.eye(4) if init is None else init
     return _se3et.refine(_cloud(ref), _cloud(src), _guess(guess), _options(options))
+
+
+class SequenceMap:
+    """What ``register_sequence`` returns.
+
+    ``map_from_scan``: per scan, its 4x4 pose in the map (``p_map = T @ [p_scan, 1]``), or None
+    for a scan that no kept pairwise answer joins to the others; ``placed``: which scans have a
+    pose; ``anchor``: the scan whose frame the map is in; ``chained``: the poses that chaining
+    the consecutive pairwise answers alone gives (scan 0's frame), to compare with; ``edges``:
+    every registered pair (dicts with ``ref``, ``src``, ``kind`` ``"sequence"`` or ``"loop"``,
+    ``ref_from_src``, ``reliable``, ``fitness``, ``weight`` in the pose graph, ``inlier``,
+    ``residual_sigmas``, ``error``); ``map``: the merged, voxelised cloud, (M, 3) float32;
+    ``voxel_size``: the pairwise voxel the settings are multiples of."""
+
+    def __init__(self, record: Dict[str, Any], points: np.ndarray) -> None:
+        pose = lambda rows: None if rows is None else np.asarray(rows, dtype=np.float64)
+        self.anchor: int = record["anchor"]
+        self.voxel_size: float = record["voxel_size"]
+        self.map_from_scan: List[Optional[np.ndarray]] = [pose(p) for p in record["map_from_scan"]]
+        self.chained: List[Optional[np.ndarray]] = [pose(p) for p in record["chained"]]
+        self.edges: List[Dict[str, Any]] = record["edges"]
+        self.map: np.ndarray = points
+
+    @property
+    def placed(self) -> List[bool]:
+        """Per scan, whether it has a pose in the map."""
+        return [p is not None for p in self.map_from_scan]
+
+    def __repr__(self) -> str:
+        kept = sum(e["inlier"] for e in self.edges)
+        return (f"SequenceMap({sum(self.placed)}/{len(self.placed)} scans placed, "
+                f"{kept}/{len(self.edges)} pairs kept, {len(self.map)} map points)")
+
+
+def register_sequence(
+    clouds: List[CloudLike],
+    method: str = "auto",
+    *,
+    model: Optional["Model"] = None,
+    map_options: Optional[Dict[str, Any]] = None,
+    progress: Progress = None,
+    **options: Any,
+) -> SequenceMap:
+    """Registers a sequence of scans into one map: each scan onto the ``window`` scans before it
+    (default 2), then loop closures (pairs far apart in the sequence whose clouds, as placed so
+    far, overlap), every pair as ``register(..., method, **options)`` does (seeded per pair
+    from ``seed``), then one pose graph over the reliable answers that rejects those its loops
+    contradict; the scans' poses and the merged cloud come back as a ``SequenceMap``.
+
+    ``model``: a loaded ``Model`` for ``"se3et"`` / ``"auto"`` (otherwise the network is loaded
+    once for the call). ``map_options``: fields of the Rust ``MapConfig`` (``window``,
+    ``loop_closures``, ``loop_min_overlap``, ``loop_pairs_per_scan``, ``unreliable_weight``,
+    ``rotation_sigma_deg``, ``translation_sigma_voxels``, ``outlier_sigmas``, ``map_voxels``);
+    unknown ones raise ``ConfigError``. ``progress``: a callable given ``(done, total)`` after
+    each pair (``total`` grows when the loop closures are known), or True for a line on stderr.
+    """
+    encoded_map = _options(map_options or {})
+    # The Rust side reports (stage, done, total) per stage; the user's callback sees one count.
+    current: Dict[str, Any] = {"stage": None, "total": 0, "finished": 0, "tick": None}
+
+    def report(stage: str, done: int, total: int) -> None:
+        if stage != current["stage"]:
+            current["finished"] += current["total"]
+            current.update(stage=stage, total=total)
+            if not callable(progress):
+                current["tick"] = _progress(progress, total, f"se3et.register_sequence ({stage})")
+        if callable(progress):
+            progress(current["finished"] + done, current["finished"] + total)
+        else:
+            current["tick"](done)
+
+    record, points = _se3et.register_sequence(
+        [_cloud(c) for c in clouds],
+        method,
+        _options(options),
+        encoded_map,
+        report,
+        None if model is None else model._model,
+    )
+    return SequenceMap(json.loads(record), points)
 
 
 def read_cloud(path: Union[str, "os.PathLike[str]"]) -> np.ndarray:

@@ -42,6 +42,25 @@ def refine(
     target: Optional[CloudLike] = None,
     **options: Any,
 ) -> RegistrationResult: ...
+class SequenceMap:
+    anchor: int
+    voxel_size: float
+    map_from_scan: List[Optional[npt.NDArray[np.float64]]]
+    chained: List[Optional[npt.NDArray[np.float64]]]
+    edges: List[Dict[str, Any]]
+    map: npt.NDArray[np.float32]
+    @property
+    def placed(self) -> List[bool]: ...
+
+def register_sequence(
+    clouds: List[CloudLike],
+    method: str = "auto",
+    *,
+    model: Optional["Model"] = None,
+    map_options: Optional[Dict[str, Any]] = None,
+    progress: Union[None, bool, Callable[[int, int], Any]] = None,
+    **options: Any,
+) -> SequenceMap: ...
 def default_options(method: str = "auto") -> Dict[str, Any]: ...
 def read_cloud(path: PathLike) -> npt.NDArray[np.float32]: ...
 def write_cloud(path: PathLike, points: CloudLike) -> None: ...

@@ -1,6 +1,6 @@
 """Stubs of the native module (see se3et/__init__.py for the documented API)."""
 
-from typing import Any, Dict, List, Optional, Tuple
+from typing import Any, Callable, Dict, List, Optional, Tuple
 
 import numpy as np
 import numpy.typing as npt
@@ -50,6 +50,14 @@ class Model:
 
 def register(ref: Any, src: Any, method: str, options_json: str, init: Optional[Any] = None) -> RegistrationResult: ...
 def refine(ref: Any, src: Any, init: Any, options_json: str) -> RegistrationResult: ...
+def register_sequence(
+    clouds: List[Any],
+    method: str,
+    options_json: str,
+    map_json: str,
+    progress: Optional[Callable[[str, int, int], Any]] = None,
+    model: Optional[Model] = None,
+) -> Tuple[str, npt.NDArray[np.float32]]: ...
 def default_options(method: str) -> str: ...
 def read_cloud(path: str) -> npt.NDArray[np.float32]: ...
 def write_cloud(path: str, points: Any) -> None: ...

@@ -28,6 +28,7 @@ use se3et::{InputScale, Method, PointCloud, RegisterOptions};
 
 mod errors;
 mod options;
+mod sequence;
 
 use errors::{
     BindingError, ConfigError, FormatError, InvalidInputError, IoError, RegistrationFailed,
@@ -804,6 +805,7 @@ fn _se3et(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Model>()?;
     m.add_function(wrap_pyfunction!(register, m)?)?;
     m.add_function(wrap_pyfunction!(refine, m)?)?;
+    m.add_function(wrap_pyfunction!(sequence::register_sequence, m)?)?;
     m.add_function(wrap_pyfunction!(default_options, m)?)?;
     m.add_function(wrap_pyfunction!(read_cloud, m)?)?;
     m.add_function(wrap_pyfunction!(write_cloud, m)?)?;

@@ -5,6 +5,7 @@ pub mod error;
 pub mod kitti;
 pub mod pair_list;
 pub mod pickle;
+pub mod scan_files;
 pub mod stream;
 pub mod synth;
 pub mod threedmatch;

@@ -241,6 +241,45 @@ pub fn read_fragment(path: &Path) -> Result<Vec<[f32; 3]>> {
     Ok(points)
 }
 
+/// The ground-truth pose of a fragment from its `.info.txt` (the test set's files beside each
+/// `cloud_bin_N.pth`): a header line (scene, sequence, first and last frame), then the 4×4
+/// `world_from_fragment` matrix, row by row.
+///
+/// # Errors
+/// [`DataError::Io`] for an unreadable file; [`DataError::Parse`] naming the line when it holds
+/// fewer than 16 numbers after the header or a non-number; [`DataError::Geometry`] when the
+/// matrix is not a rigid motion.
+pub fn read_info_pose(path: &Path) -> Result<Isometry3<f64>> {
+    let text = std::fs::read_to_string(path).map_err(|source| DataError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let mut values = Vec::with_capacity(16);
+    for (index, line) in text.lines().enumerate().skip(1) {
+        for word in line.split_whitespace() {
+            let value: f64 = word.parse().map_err(|_| DataError::Parse {
+                path: path.to_path_buf(),
+                line: index + 1,
+                reason: format!("`{word}` is not a number"),
+            })?;
+            values.push(value);
+        }
+    }
+    if values.len() != 16 {
+        return Err(DataError::Parse {
+            path: path.to_path_buf(),
+            line: text.lines().count(),
+            reason: format!(
+                "expected a header line and a 4x4 matrix (16 numbers), got {} numbers",
+                values.len()
+            ),
+        });
+    }
+    Ok(se3::isometry_from_matrix(&Matrix4::from_row_slice(
+        &values,
+    ))?)
+}
+
 /// Resolves a metadata path (`test/<scene>/cloud_bin_k.pth`) under `root`, falling back to the
 /// same stem with `.npy` and then to `<root>/<scene>/cloud_bin_k.*` (the layout without the
 /// subset folder), so pre-converted fragments are found.
@@ -482,5 +521,34 @@ mod tests {
             apply_point_limit(points.clone(), Some(5000), &mut StdRng::seed_from_u64(5)),
             points
         );
+    }
+
+    #[test]
+    fn info_poses_are_read_as_written_and_bad_files_name_their_line() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("cloud_bin_0.info.txt");
+        // The layout of the test set's files: a tab-separated header, then the matrix.
+        std::fs::write(
+            &path,
+            "7-scenes-redkitchen\t seq-01\t 0\t 49\t\n\
+             0.0 -1.0 0.0 1.5\n1.0 0.0 0.0 -2.0\n0.0 0.0 1.0 0.25\n0.0 0.0 0.0 1.0\n",
+        )
+        .unwrap();
+        let pose = read_info_pose(&path).unwrap();
+        let moved = se3::transform_point(&pose, &[1.0, 0.0, 0.0]);
+        assert_eq!(moved, [1.5, -1.0, 0.25]);
+        std::fs::write(&path, "header\n1 0 0 0\n0 1 0 0\n0 0 1 0\n").unwrap();
+        let err = read_info_pose(&path).unwrap_err().to_string();
+        assert!(
+            err.contains("cloud_bin_0.info.txt") && err.contains("12 numbers"),
+            "{err}"
+        );
+        std::fs::write(&path, "header\n1 0 0 0\n0 1 x 0\n0 0 1 0\n0 0 0 1\n").unwrap();
+        let err = read_info_pose(&path).unwrap_err().to_string();
+        assert!(err.contains(":3:") && err.contains("`x`"), "{err}");
+        assert!(matches!(
+            read_info_pose(&dir.path().join("missing.info.txt")),
+            Err(DataError::Io { .. })
+        ));
     }
 }

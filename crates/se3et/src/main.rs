@@ -31,6 +31,8 @@ enum Command {
     Register(commands::register::Args),
     /// Refine a guess of `ref_from_src` by ICP alone (no global search).
     Refine(commands::refine::Args),
+    /// Register a folder of scans into one map: poses of every scan and the merged cloud.
+    Map(commands::map::Args),
     /// Evaluate registration over a benchmark's pairs.
     Eval(commands::eval::Args),
     /// Generate synthetic scan pairs with ground truth.
@@ -47,10 +49,10 @@ enum Command {
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
-    // `adapt` registers thousands of pairs: their per-pair warnings would bury the progress
-    // (the labels journal says what each pair gave); SE3ET_LOG still overrides.
+    // `adapt` and `map` register hundreds of pairs: their per-pair warnings would bury the
+    // progress (the labels journal, edges.csv, say what each pair gave); SE3ET_LOG still overrides.
     let default_level = match cli.command {
-        Command::Adapt(_) => "error",
+        Command::Adapt(_) | Command::Map(_) => "error",
         _ => "warn",
     };
     tracing_subscriber::fmt()
@@ -67,6 +69,7 @@ fn main() -> std::process::ExitCode {
         Command::Downsample(args) => commands::downsample::run(args),
         Command::Register(args) => commands::register::run(args),
         Command::Refine(args) => commands::refine::run(args),
+        Command::Map(args) => commands::map::run(args),
         Command::Eval(args) => commands::eval::run(args),
         Command::Synth(args) => commands::synth::run(args),
         Command::Equivariance(args) => commands::equivariance::run(args),

@@ -7,6 +7,7 @@ pub mod equivariance;
 pub mod eval;
 pub mod eval_table;
 pub mod info;
+pub mod map;
 pub mod models;
 pub mod refine;
 pub mod register;

@@ -1,7 +1,5 @@
 //! `se3et models`: the shipped models, one line each (`--model NAME` picks one).
 
-use std::io::Write as _;
-
 /// Arguments of `se3et models`.
 #[derive(clap::Args)]
 pub struct Args {}
@@ -10,6 +8,7 @@ pub struct Args {}
 #[cfg(feature = "network")]
 pub fn run(_args: Args) -> anyhow::Result<()> {
     use se3et::models::{DEFAULT_MODEL, SHIPPED_MODELS};
+    use std::io::Write as _;
     let width = SHIPPED_MODELS
         .iter()
         .map(|m| m.name.len())

@@ -248,6 +248,8 @@ impl MethodArgs {
     ///
     /// # Errors
     /// When the method fails or is not available, or `poses` is given for FPFH.
+    // Without the network, nothing is prepared.
+    #[cfg_attr(not(feature = "network"), allow(unused_variables))]
     fn register_poses(
         &self,
         prepared: &Prepared,

@@ -3,22 +3,20 @@
 //! compared as numbers (`scan_2` before `scan_10`), pairs only within a scene; or a CSV that
 //! lists the candidate pairs itself ([`read_candidates`]).
 
-use std::cmp::Ordering;
 use std::path::{Path, PathBuf};
 
+use se3et_data::scan_files::{SCAN_EXTENSIONS, is_scan, sorted_entries};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Result, TrainError};
-
-/// File extensions of the scan formats se3et reads.
-pub const SCAN_EXTENSIONS: [&str; 6] = ["ply", "pcd", "npy", "xyz", "bin", "pth"];
 
 /// One scene: its name (the folder's) and its scans in order.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Scene {
     /// Folder name.
     pub name: String,
-    /// Scan files, ordered by [`natural_cmp`] of their names.
+    /// Scan files, ordered by
+    /// [`natural_cmp`](se3et_data::scan_files::natural_cmp) of their names.
     pub scans: Vec<PathBuf>,
 }
 
@@ -37,59 +35,11 @@ pub struct Candidate {
     pub src_path: PathBuf,
 }
 
-/// Orders names with runs of digits compared by value, the rest byte-wise.
-pub fn natural_cmp(a: &str, b: &str) -> Ordering {
-    fn chunks(s: &str) -> Vec<(bool, &str)> {
-        let mut out = Vec::new();
-        let mut start = 0;
-        let bytes = s.as_bytes();
-        for i in 1..=bytes.len() {
-            if i == bytes.len() || bytes[i].is_ascii_digit() != bytes[start].is_ascii_digit() {
-                out.push((bytes[start].is_ascii_digit(), &s[start..i]));
-                start = i;
-            }
-        }
-        out
-    }
-    let (ca, cb) = (chunks(a), chunks(b));
-    for ((da, sa), (db, sb)) in ca.iter().zip(&cb) {
-        let order = if *da && *db {
-            let (ta, tb) = (sa.trim_start_matches('0'), sb.trim_start_matches('0'));
-            ta.len().cmp(&tb.len()).then_with(|| ta.cmp(tb))
-        } else {
-            sa.cmp(sb)
-        };
-        if order != Ordering::Equal {
-            return order;
-        }
-    }
-    ca.len().cmp(&cb.len()).then_with(|| a.cmp(b))
-}
-
 fn read_dir_sorted(dir: &Path) -> Result<Vec<PathBuf>> {
-    let io = |source| TrainError::Io {
+    sorted_entries(dir).map_err(|source| TrainError::Io {
         path: dir.to_path_buf(),
         source,
-    };
-    let mut entries: Vec<PathBuf> = std::fs::read_dir(dir)
-        .map_err(io)?
-        .map(|e| e.map(|e| e.path()).map_err(io))
-        .collect::<Result<_>>()?;
-    entries.sort_by(|a, b| {
-        natural_cmp(
-            &a.file_name().unwrap_or_default().to_string_lossy(),
-            &b.file_name().unwrap_or_default().to_string_lossy(),
-        )
-    });
-    Ok(entries)
-}
-
-fn is_scan(path: &Path) -> bool {
-    path.is_file()
-        && path
-            .extension()
-            .and_then(|e| e.to_str())
-            .is_some_and(|e| SCAN_EXTENSIONS.contains(&e.to_ascii_lowercase().as_str()))
+    })
 }
 
 /// The scenes under `root`: each subfolder holding scans is a scene; scans directly in `root`
@@ -255,28 +205,6 @@ pub fn read_candidates(csv: &Path) -> Result<Vec<Candidate>> {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn names_sort_with_numbers_by_value() {
-        let mut names = vec![
-            "cloud_bin_10.pth",
-            "cloud_bin_2.pth",
-            "cloud_bin_1.pth",
-            "a.ply",
-            "cloud_bin_02.pth",
-        ];
-        names.sort_by(|a, b| natural_cmp(a, b));
-        assert_eq!(
-            names,
-            [
-                "a.ply",
-                "cloud_bin_1.pth",
-                "cloud_bin_02.pth",
-                "cloud_bin_2.pth",
-                "cloud_bin_10.pth"
-            ]
-        );
-    }
 
     #[test]
     fn scenes_are_subfolders_and_pairs_stay_within_a_scene_and_the_gap() {
