@@ -53,15 +53,18 @@ fn three_scans_are_placed_as_their_true_poses_say_and_every_output_is_written() 
     std::fs::create_dir(&scans).unwrap();
     scans_folder(&scans);
     let out = dir.path().join("map");
-    let (ok, stdout, stderr) = se3et(&[
-        "map",
-        scans.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-        "--method",
-        "fpfh",
-        "--gt-info",
-    ]);
+    let map = |flag: &str| {
+        se3et(&[
+            "map",
+            scans.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--method",
+            "fpfh",
+            flag,
+        ])
+    };
+    let (ok, stdout, stderr) = map("--gt-info");
     assert!(ok, "{stderr}");
     assert!(stdout.contains("3/3 scans placed"), "{stdout}");
     assert!(
@@ -96,12 +99,12 @@ fn three_scans_are_placed_as_their_true_poses_say_and_every_output_is_written() 
     assert!(se3et::geometry::se3::translation_error(&pose, &truth) < 0.1);
     let tum = std::fs::read_to_string(out.join("poses.tum")).unwrap();
     assert_eq!(tum.lines().filter(|l| !l.starts_with('#')).count(), 3);
-    let map = se3et::cloud::io::read(out.join("map.ply")).unwrap();
+    let merged = se3et::cloud::io::read(out.join("map.ply")).unwrap();
     let ref_points = se3et::cloud::io::read(demo("ref.npy")).unwrap().len();
     assert!(
-        map.len() > 1000 && map.len() < 3 * ref_points,
+        merged.len() > 1000 && merged.len() < 3 * ref_points,
         "{}",
-        map.len()
+        merged.len()
     );
     let summary: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
@@ -111,15 +114,7 @@ fn three_scans_are_placed_as_their_true_poses_say_and_every_output_is_written() 
     // --resume reuses every answer of pairs.jsonl: the same poses, nothing registered again.
     let journal = std::fs::read_to_string(out.join("pairs.jsonl")).unwrap();
     assert_eq!(journal.lines().count(), 3);
-    let (ok, _, stderr) = se3et(&[
-        "map",
-        scans.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-        "--method",
-        "fpfh",
-        "--resume",
-    ]);
+    let (ok, _, stderr) = map("--resume");
     assert!(
         ok && stderr.contains("resuming: 3 pairwise answers"),
         "{stderr}"
@@ -133,15 +128,7 @@ fn three_scans_are_placed_as_their_true_poses_say_and_every_output_is_written() 
     std::fs::rename(scans.join("scan_2.npy"), scans.join("scan_3.npy")).unwrap();
     std::fs::copy(scans.join("scan_1.npy"), scans.join("scan_2.npy")).unwrap();
     std::fs::rename(scans.join("scan_0.npy"), scans.join("scan_00a.npy")).unwrap();
-    let (ok, _, stderr) = se3et(&[
-        "map",
-        scans.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-        "--method",
-        "fpfh",
-        "--resume",
-    ]);
+    let (ok, _, stderr) = map("--resume");
     assert!(
         !ok && stderr.contains("not the scans of this folder"),
         "{stderr}"
