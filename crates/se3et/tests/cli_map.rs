@@ -124,6 +124,9 @@ fn three_scans_are_placed_as_their_true_poses_say_and_every_output_is_written() 
         std::fs::read_to_string(out.join("pairs.jsonl")).unwrap(),
         journal
     );
+    // Without --resume, an earlier run's answers are not overwritten.
+    let (ok, _, stderr) = map("--gt-info");
+    assert!(!ok && stderr.contains("--resume reuses them"), "{stderr}");
     // A journal of other scans is refused rather than silently reused.
     std::fs::rename(scans.join("scan_2.npy"), scans.join("scan_3.npy")).unwrap();
     std::fs::copy(scans.join("scan_1.npy"), scans.join("scan_2.npy")).unwrap();

@@ -140,6 +140,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .with_context(|| format!("cannot create {}", args.out.display()))?;
 
     let journal_path = args.out.join("pairs.jsonl");
+    anyhow::ensure!(
+        args.resume || std::fs::metadata(&journal_path).map_or(true, |m| m.len() == 0),
+        "{} holds the pairwise answers of an earlier run: --resume reuses them, or choose \
+         another --out",
+        journal_path.display()
+    );
     let mut known = if args.resume {
         read_journal(&journal_path, &files)?
     } else {
