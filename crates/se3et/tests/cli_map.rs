@@ -46,6 +46,20 @@ fn scans_folder(dir: &Path) {
     write_info(&dir.join("scan_2.info.txt"), &(truth * moved.inverse()));
 }
 
+/// Runs `se3et map FOLDER --out OUT --method fpfh` with `extra` flags.
+fn map_fpfh(folder: &Path, out: &Path, extra: &[&str]) -> (bool, String, String) {
+    let mut args = vec![
+        "map",
+        folder.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--method",
+        "fpfh",
+    ];
+    args.extend_from_slice(extra);
+    se3et(&args)
+}
+
 #[test]
 fn three_scans_are_placed_as_their_true_poses_say_and_every_output_is_written() {
     let dir = tempfile::tempdir().unwrap();
@@ -53,17 +67,7 @@ fn three_scans_are_placed_as_their_true_poses_say_and_every_output_is_written() 
     std::fs::create_dir(&scans).unwrap();
     scans_folder(&scans);
     let out = dir.path().join("map");
-    let map = |flag: &str| {
-        se3et(&[
-            "map",
-            scans.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-            "--method",
-            "fpfh",
-            flag,
-        ])
-    };
+    let map = |flag: &str| map_fpfh(&scans, &out, &[flag]);
     let (ok, stdout, stderr) = map("--gt-info");
     assert!(ok, "{stderr}");
     assert!(stdout.contains("3/3 scans placed"), "{stdout}");
@@ -143,18 +147,7 @@ fn a_folder_without_two_scans_a_missing_folder_and_a_missing_pose_file_are_named
     let dir = tempfile::tempdir().unwrap();
     std::fs::copy(demo("ref.npy"), dir.path().join("only.npy")).unwrap();
     let out = dir.path().join("out");
-    let run = |folder: &Path, extra: &[&str]| {
-        let mut args = vec![
-            "map",
-            folder.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-            "--method",
-            "fpfh",
-        ];
-        args.extend_from_slice(extra);
-        se3et(&args)
-    };
+    let run = |folder: &Path, extra: &[&str]| map_fpfh(folder, &out, extra);
     let (ok, _, stderr) = run(dir.path(), &[]);
     assert!(
         !ok && stderr.contains("needs at least two scans"),

@@ -486,6 +486,14 @@ fn confirm_bridges(
     Ok(())
 }
 
+/// The pairs registered so far, each as (lower scan, higher scan).
+fn registered_pairs(edges: &[MapEdge]) -> std::collections::BTreeSet<(usize, usize)> {
+    edges
+        .iter()
+        .map(|e| (e.ref_scan.min(e.src_scan), e.ref_scan.max(e.src_scan)))
+        .collect()
+}
+
 /// Step 3's pairs: for each group of unplaced scans (joined among themselves by usable edges),
 /// `k` of its scans against `k` placed ones, not registered before.
 fn bridge_candidates(
@@ -505,15 +513,13 @@ fn bridge_candidates(
             .filter(|e| e.weight > 0.0)
             .map(|e| (e.ref_scan, e.src_scan)),
     );
-    let registered: std::collections::BTreeSet<(usize, usize)> =
-        edges.iter().map(|e| (e.ref_scan, e.src_scan)).collect();
+    let registered = registered_pairs(edges);
     let targets = spread(&placed, k);
     let mut pairs = Vec::new();
     let mut roots: Vec<usize> = (0..n)
         .filter(|&i| !solution.graph.connected[i])
         .map(|i| group[i])
         .collect();
-    roots.dedup();
     roots.sort_unstable();
     roots.dedup();
     for root in roots {
@@ -564,10 +570,7 @@ fn loop_candidates(
             placed.push((i, tree));
         }
     }
-    let registered: std::collections::BTreeSet<(usize, usize)> = edges
-        .iter()
-        .map(|e| (e.ref_scan.min(e.src_scan), e.ref_scan.max(e.src_scan)))
-        .collect();
+    let registered = registered_pairs(edges);
     let radius_sq = cell * cell;
     let mut candidates: Vec<(f64, usize, usize)> = Vec::new();
     for (x, (i, tree_i)) in placed.iter().enumerate() {

@@ -13,6 +13,7 @@ use se3et::PointCloud;
 use se3et::registration::mapping::{
     MapConfig, MapEdge, MapObserver, SequenceMap, build_map, merged_map, placed_within,
 };
+use se3et::registration::pipeline::matrix_rows;
 
 use super::register::{MethodArgs, Prepared, read_cloud};
 
@@ -296,6 +297,15 @@ fn info_pose(scan: &Path) -> anyhow::Result<Isometry3<f64>> {
         .with_context(|| format!("--gt-info: the pose of {}", scan.display()))
 }
 
+/// The 16 entries of a pose's 4x4 matrix, row by row, to 9 decimals (poses.log, edges.csv).
+fn pose_entries(pose: &Isometry3<f64>) -> Vec<String> {
+    matrix_rows(pose)
+        .iter()
+        .flatten()
+        .map(|v| format!("{v:.9}"))
+        .collect()
+}
+
 fn write_outputs(
     out: &Path,
     files: &[PathBuf],
@@ -319,9 +329,7 @@ fn write_outputs(
     let mut tum = String::from("# index tx ty tz qx qy qz qw (map_from_scan)\n");
     for (i, pose) in &placed {
         let _ = writeln!(log, "{i}\t{i}\t{}", files.len());
-        let m = pose.to_homogeneous();
-        for r in 0..4 {
-            let row: Vec<String> = (0..4).map(|c| format!("{:.9}", m[(r, c)])).collect();
+        for row in pose_entries(pose).chunks(4) {
             let _ = writeln!(log, "{}", row.join("\t"));
         }
         let (t, q) = (pose.translation.vector, pose.rotation);
@@ -342,18 +350,12 @@ fn write_outputs(
     let name = |i: usize| file_name(&files[i]);
     for e in &map.edges {
         let (reliable, fitness, pose, error) = match &e.result {
-            Ok(r) => {
-                let m = r.ref_from_src.to_homogeneous();
-                let pose: Vec<String> = (0..16)
-                    .map(|k| format!("{:.9}", m[(k / 4, k % 4)]))
-                    .collect();
-                (
-                    r.reliable.to_string(),
-                    format!("{:.4}", r.fitness),
-                    pose.join(","),
-                    String::new(),
-                )
-            }
+            Ok(r) => (
+                r.reliable.to_string(),
+                format!("{:.4}", r.fitness),
+                pose_entries(&r.ref_from_src).join(","),
+                String::new(),
+            ),
             Err(err) => (
                 String::new(),
                 String::new(),
