@@ -9,9 +9,12 @@ use se3et::network::LoadedNetwork;
 use se3et::registration::mapping::{MapConfig, MapEdge, MapObserver, build_map, merged_map};
 use se3et::registration::pipeline::matrix_rows;
 
+use crate::arrays::{cloud_from, points_to_array};
 use crate::errors::{BindingError, to_py_err};
+use crate::model::Model;
 use crate::options::MethodOptions;
-use crate::{Model, cloud_from, compute, points_to_array, register_with};
+use crate::result::register_with;
+use crate::runtime::compute;
 
 /// Calls the Python `progress(stage, done, total)` after each pair; the first exception it
 /// raises is kept and re-raised when the map is done.

@@ -93,12 +93,33 @@ def test_read_write_and_voxel_downsample_round_trip(demo, tmp_path):
     assert len(centroids) == len(cells)
 
 
-def test_render_writes_a_png_of_four_panels(demo_result, tmp_path):
-    path = tmp_path / "pair.png"
-    demo_result.render(path, panel_px=100)
-    data = path.read_bytes()
-    assert data[1:4] == b"PNG"
-    assert int.from_bytes(data[16:20], "big") == 200 and int.from_bytes(data[20:24], "big") == 200
+def test_render_writes_a_png_of_four_panels_and_a_caption_strip(demo, demo_result, tmp_path):
+    _, _, gt = demo
+    size = {}
+    for name, kwargs in [("bare", dict(legend=False)), ("legend", {}), ("gt", dict(gt=gt))]:
+        path = tmp_path / f"{name}.png"
+        demo_result.render(path, panel_px=100, **kwargs)
+        data = path.read_bytes()
+        assert data[1:4] == b"PNG"
+        size[name] = (int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big"))
+    assert size["bare"] == (200, 200)
+    # The strip under the panels: the legend and one caption line; with gt, one line more (RRE, RTE).
+    assert size["legend"][0] == 200 and size["legend"][1] > 200
+    assert size["gt"][1] > size["legend"][1]
+    with pytest.raises(se3et.InvalidInputError, match="gt must be a 4x4"):
+        demo_result.render(tmp_path / "x.png", gt=np.eye(3))
+
+
+def test_correspondence_indices_name_the_nearest_input_points(demo, demo_result):
+    ref, src, _ = demo
+    indices = demo_result.correspondence_indices
+    ref_corr, src_corr = demo_result.correspondences
+    assert indices.dtype == np.int64 and indices.shape == (len(ref_corr), 2)
+    for cloud, points, column in ((ref, ref_corr, 0), (src, src_corr, 1)):
+        cloud = np.asarray(cloud, dtype=np.float32)
+        for k in range(0, len(points), 50):
+            d = ((cloud - points[k]) ** 2).sum(axis=1)
+            assert d[indices[k, column]] <= d.min() * (1 + 1e-5), (column, k)
 
 
 def test_evaluate_reports_progress_after_each_pair(demo, tmp_path):

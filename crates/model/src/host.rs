@@ -199,6 +199,7 @@ pub(crate) fn linear_rows(
     [rows, cin, cout]: [usize; 3],
 ) -> Vec<f32> {
     use rayon::prelude::*;
+    crate::profile::gemm([rows, cin, cout], true, 1);
     let tile_rows = (LINEAR_TILE_FLOATS / cout).max(1);
     let mut out = zeroed(rows * cout);
     out.par_chunks_mut(tile_rows * cout)

@@ -20,6 +20,7 @@ pub mod error;
 pub mod host;
 pub mod loss;
 pub mod matching;
+pub mod profile;
 pub mod se3et;
 pub mod supervision;
 pub mod test_util;

@@ -28,6 +28,7 @@ use crate::matching::{
     OptimalTransportConfig, PatchPairs, fine_matching_and_lgr, point_to_node_partition,
     superpoint_matching,
 };
+use crate::profile::span;
 use crate::supervision::{NodeCorrespondences, PatchSet, node_correspondences, training_targets};
 use crate::transformer::{GeometricTransformer, TransformerInput, TransformerOutput};
 use crate::weights::{
@@ -452,16 +453,16 @@ impl Se3et {
 
         // 1. Stack-mode neighbour pyramid (reference §2.1).
         let start = Instant::now();
-        let pyramid = match input {
+        let pyramid = span("pyramid", || match input {
             Se3etInput::Clouds {
                 ref_points,
                 src_points,
             } => {
                 let pyramid = build_pyramid(&ref_points, &src_points, &config.pyramid_config())?;
-                StackedPyramid::from_pyramid(&pyramid, device)?
+                StackedPyramid::from_pyramid(&pyramid, device)
             }
-            Se3etInput::Pyramid(pyramid) => *pyramid,
-        };
+            Se3etInput::Pyramid(pyramid) => Ok(*pyramid),
+        })?;
         timings_ms.insert("pyramid".to_string(), elapsed_ms(start));
 
         // 2-5. Backbone, transformer, patches.
@@ -469,13 +470,15 @@ impl Se3et {
 
         // 6. Superpoint matching: dual-normalised top-N pairs (paper §IV-C, ref §5 step 2).
         let start = Instant::now();
-        let coarse = superpoint_matching(
-            &encoded.ref_feats_c,
-            &encoded.src_feats_c,
-            &encoded.ref_partition.node_valid,
-            &encoded.src_partition.node_valid,
-            &config.coarse_matching,
-        )?;
+        let coarse = span("coarse matching", || {
+            superpoint_matching(
+                &encoded.ref_feats_c,
+                &encoded.src_feats_c,
+                &encoded.ref_partition.node_valid,
+                &encoded.src_partition.node_valid,
+                &config.coarse_matching,
+            )
+        })?;
         if coarse.is_empty() {
             return Err(ModelError::Pose(
                 "superpoint matching selected no pair (no non-empty patch in a cloud)".into(),
@@ -483,21 +486,28 @@ impl Se3et {
         }
 
         // 7-8. Patch scores and optimal transport.
-        let assignment = self.assign_patches(&encoded, &coarse.ref_indices, &coarse.src_indices);
-        let log_scores = assignment.host_scores()?;
+        let (assignment, log_scores) = span("optimal transport", || {
+            let assignment =
+                self.assign_patches(&encoded, &coarse.ref_indices, &coarse.src_indices);
+            let log_scores = assignment.host_scores()?;
+            Ok::<_, ModelError>((assignment, log_scores))
+        })?;
         *timings_ms.entry("matching".to_string()).or_default() += elapsed_ms(start);
 
         // 9. Fine matching (mutual top-k) and LGR, or RANSAC on the top-N (ref §5 steps 5-6).
         let start = Instant::now();
-        let correspondences =
-            fine_matching_and_lgr(&assignment.patches, &log_scores, &config.fine_matching)?;
-        let ref_from_src = match config.pose.estimator {
-            PoseEstimator::Lgr => correspondences.ref_from_src,
-            PoseEstimator::Ransac => crate::matching::ransac::ransac_on_top_correspondences(
-                &correspondences,
-                &config.pose,
-            )?,
-        };
+        let (correspondences, ref_from_src) = span("pose", || {
+            let correspondences =
+                fine_matching_and_lgr(&assignment.patches, &log_scores, &config.fine_matching)?;
+            let ref_from_src = match config.pose.estimator {
+                PoseEstimator::Lgr => correspondences.ref_from_src,
+                PoseEstimator::Ransac => crate::matching::ransac::ransac_on_top_correspondences(
+                    &correspondences,
+                    &config.pose,
+                )?,
+            };
+            Ok::<_, ModelError>((correspondences, ref_from_src))
+        })?;
         timings_ms.insert("pose".to_string(), elapsed_ms(start));
         timings_ms.insert("total".to_string(), elapsed_ms(total));
         tracing::debug!(?timings_ms, "se3et forward");
@@ -535,7 +545,7 @@ impl Se3et {
         }
         // 2. E2PN backbone: equivariant coarse and invariant fine features (paper §IV-A, ref §3).
         let start = Instant::now();
-        let mut backbone = self.backbone.forward(&pyramid.input)?;
+        let mut backbone = span("backbone", || self.backbone.forward(&pyramid.input))?;
         if !keep_stages {
             backbone.stage_equivariant.clear();
             backbone.stage_invariant.clear();
@@ -562,19 +572,21 @@ impl Se3et {
         // 4. Geometric transformer on the equivariant superpoint features (paper §IV-B, ref §4).
         let start = Instant::now();
         let device = backbone.feats_c.device();
-        let transformer = self.transformer.forward(TransformerInput {
-            ref_points: points_tensor(ref_points_c, &device),
-            src_points: points_tensor(src_points_c, &device),
-            ref_feats: backbone.feats_c.clone().slice([
-                0..num_ref_c,
-                0..num_anchors,
-                0..coarse_dim,
-            ]),
-            src_feats: backbone.feats_c.clone().slice([
-                num_ref_c..num_ref_c + num_src_c,
-                0..num_anchors,
-                0..coarse_dim,
-            ]),
+        let transformer = span("transformer", || {
+            self.transformer.forward(TransformerInput {
+                ref_points: points_tensor(ref_points_c, &device),
+                src_points: points_tensor(src_points_c, &device),
+                ref_feats: backbone.feats_c.clone().slice([
+                    0..num_ref_c,
+                    0..num_anchors,
+                    0..coarse_dim,
+                ]),
+                src_feats: backbone.feats_c.clone().slice([
+                    num_ref_c..num_ref_c + num_src_c,
+                    0..num_anchors,
+                    0..coarse_dim,
+                ]),
+            })
         })?;
         let ref_feats_c = l2_normalize(transformer.ref_feats.clone());
         let src_feats_c = l2_normalize(transformer.src_feats.clone());

@@ -19,6 +19,7 @@ use nalgebra::{Isometry3, Matrix4, Point3};
 use serde::{Deserialize, Serialize};
 
 use se3et_cloud::PointCloud;
+use se3et_cloud::neighbors::KdTree;
 use se3et_cloud::voxel::{VoxelMode, voxel_subsample_points};
 
 use crate::RegistrationError;
@@ -185,6 +186,46 @@ pub struct CorrespondencePoints {
     pub ref_points: Vec<[f32; 3]>,
     /// Source side, in the src frame.
     pub src_points: Vec<[f32; 3]>,
+}
+
+impl CorrespondencePoints {
+    /// Each correspondence as `[ref_index, src_index]`: the nearest point of `ref_cloud` to its
+    /// ref side and of `src_cloud` to its src side (smallest index on a tie). The methods match
+    /// subsampled points (voxel centroids, the network's points), so an index names the input
+    /// point nearest a matched point. Open3D's `correspondence_set` holds `[source, target]`,
+    /// the columns swapped.
+    ///
+    /// # Errors
+    /// [`RegistrationError::TooFewPoints`] when there are correspondences but a cloud is empty;
+    /// [`RegistrationError::Index`] when a cloud has a non-finite point.
+    pub fn nearest_indices(
+        &self,
+        ref_cloud: &[[f32; 3]],
+        src_cloud: &[[f32; 3]],
+    ) -> Result<Vec<[usize; 2]>, RegistrationError> {
+        if self.ref_points.is_empty() {
+            return Ok(Vec::new());
+        }
+        let nearest = |cloud: &[[f32; 3]], what, queries: &[[f32; 3]]| {
+            if cloud.is_empty() {
+                return Err(RegistrationError::TooFewPoints {
+                    what,
+                    got: 0,
+                    need: 1,
+                });
+            }
+            let tree = KdTree::new(cloud).map_err(|e| RegistrationError::Index {
+                reason: format!("{what}: {e}"),
+            })?;
+            Ok(queries
+                .iter()
+                .map(|q| tree.nearest(q).map_or(0, |n| n.index))
+                .collect::<Vec<_>>())
+        };
+        let refs = nearest(ref_cloud, "ref cloud", &self.ref_points)?;
+        let srcs = nearest(src_cloud, "src cloud", &self.src_points)?;
+        Ok(refs.into_iter().zip(srcs).map(|(r, s)| [r, s]).collect())
+    }
 }
 
 /// Serde for an isometry as a row-major 4x4 `[[f64; 4]; 4]`.

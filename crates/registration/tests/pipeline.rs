@@ -405,3 +405,41 @@ fn scans_that_do_not_overlap_are_unreliable() {
     assert!(!result.reliable, "{:?}", result.plausibility);
     assert!(!result.warnings.is_empty());
 }
+
+#[test]
+fn correspondence_indices_name_the_nearest_input_points_as_brute_force_does() {
+    let ref_cloud = demo("ref.npy");
+    let src_cloud = demo("src.npy");
+    let result = register_fpfh(&ref_cloud, &src_cloud, &FpfhPipelineConfig::default()).unwrap();
+    let matches = result.correspondences.as_ref().unwrap();
+    let indices = matches
+        .nearest_indices(&ref_cloud.points, &src_cloud.points)
+        .unwrap();
+    assert_eq!(indices.len(), matches.ref_points.len());
+    assert!(indices.len() > 100, "{} correspondences", indices.len());
+    let brute = |cloud: &[[f32; 3]], q: &[f32; 3]| {
+        (0..cloud.len())
+            .min_by(|&a, &b| {
+                let d = |i: usize| se3et_cloud::neighbors::squared_distance(&cloud[i], q);
+                d(a).total_cmp(&d(b)).then(a.cmp(&b))
+            })
+            .unwrap()
+    };
+    for (k, [r, s]) in indices.iter().enumerate().step_by(7) {
+        assert_eq!(
+            *r,
+            brute(&ref_cloud.points, &matches.ref_points[k]),
+            "ref side of {k}"
+        );
+        assert_eq!(
+            *s,
+            brute(&src_cloud.points, &matches.src_points[k]),
+            "src side of {k}"
+        );
+    }
+    // An empty cloud against existing correspondences is an error, not index 0.
+    assert!(matches!(
+        matches.nearest_indices(&[], &src_cloud.points),
+        Err(RegistrationError::TooFewPoints { got: 0, .. })
+    ));
+}

@@ -6,15 +6,20 @@
 //! along +z (a 3DMatch fragment's camera axis), the right column after turning the scene 90°
 //! about x (seen from above). The ref cloud is orange, the src cloud blue (Okabe–Ito colours),
 //! each shaded darker with depth; the correspondences, when drawn, join matched points in the
-//! top row, green when they agree with the estimate and purple otherwise. The PNG has no text
-//! (no font is bundled); [`success_overlap_svg`] makes the evaluation report's plot as SVG,
-//! whose labels the browser draws.
+//! top row, green when they agree with the estimate and purple otherwise. Under the panels, a
+//! strip holds the colour legend and the caption lines the caller gives ([`caption`]: method,
+//! chosen hypothesis, fitness, and the errors against a ground truth when there is one), drawn
+//! with the embedded DejaVu Sans. [`success_overlap_svg`] makes the evaluation report's plot as
+//! SVG, whose labels the browser draws.
 
 use std::path::Path;
+use std::sync::OnceLock;
 
 use nalgebra::{Isometry3, Rotation3, Vector3};
 use plotters::prelude::*;
-use se3et_registration::pipeline::CorrespondencePoints;
+use plotters::style::FontStyle;
+use se3et_registration::metrics::{rre_deg, rte_m};
+use se3et_registration::pipeline::{CorrespondencePoints, RegistrationResult};
 use serde::{Deserialize, Serialize};
 
 /// The ref cloud's colour (Okabe–Ito orange).
@@ -43,6 +48,8 @@ pub struct RenderConfig {
     /// A correspondence agrees with the estimate when its residual under `ref_from_src` is
     /// below this, metres (default 0.1, the 3DMatch inlier radius).
     pub inlier_radius_m: f64,
+    /// Draw the strip under the panels: the colour legend and the caption lines (default true).
+    pub legend: bool,
 }
 
 impl Default for RenderConfig {
@@ -54,6 +61,7 @@ impl Default for RenderConfig {
             correspondences: true,
             max_correspondences: 150,
             inlier_radius_m: 0.1,
+            legend: true,
         }
     }
 }
@@ -200,53 +208,167 @@ fn draw_panel<DB: DrawingBackend>(
     ))
 }
 
-/// Draws the registration of `src_points` onto `ref_points` by `ref_from_src` into a PNG at
-/// `path` (layout in the module docs), `2 · panel_px` pixels square.
+/// The caption lines of a registration's picture: the method (for `auto`, which hypothesis the
+/// picture shows and its score), fitness, inlier ratio and reliability, and with `ground_truth`
+/// the rotation and translation errors against it.
+#[must_use]
+pub fn caption(result: &RegistrationResult, ground_truth: Option<&Isometry3<f64>>) -> Vec<String> {
+    let shown = result
+        .hypotheses
+        .iter()
+        .find(|h| h.chosen)
+        .map_or(String::new(), |h| {
+            format!(
+                " (shows the {} hypothesis, score {:.3})",
+                h.source, h.score.score
+            )
+        });
+    let mut lines = vec![format!(
+        "{}{shown}: fitness {:.2}, inliers {:.0} % of {} matches, {}",
+        result.method,
+        result.fitness,
+        100.0 * result.inlier_ratio,
+        result.num_correspondences,
+        if result.reliable {
+            "reliable"
+        } else {
+            "not reliable"
+        }
+    )];
+    if let Some(gt) = ground_truth {
+        lines.push(format!(
+            "against the ground truth: RRE {:.2}°, RTE {:.3} m",
+            rre_deg(&result.ref_from_src, gt),
+            rte_m(&result.ref_from_src, gt)
+        ));
+    }
+    lines
+}
+
+/// A registration to draw: the two clouds as given, the estimate, the correspondences to draw
+/// in the top row (if any) and the caption lines under the panels.
+#[derive(Debug, Clone, Copy)]
+pub struct Drawing<'a> {
+    /// The reference cloud, `(N, 3)`.
+    pub ref_points: &'a [[f32; 3]],
+    /// The source cloud, `(M, 3)`, in its own frame.
+    pub src_points: &'a [[f32; 3]],
+    /// The estimate, `p_ref = ref_from_src · p_src`.
+    pub ref_from_src: &'a Isometry3<f64>,
+    /// Matched points, ref side in the ref frame and src side in the src frame.
+    pub correspondences: Option<&'a CorrespondencePoints>,
+    /// Text lines under the legend (e.g. [`caption`]).
+    pub caption: &'a [String],
+}
+
+/// An image in memory: row-major RGB bytes.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Image {
+    /// `width · height · 3` bytes.
+    pub pixels: Vec<u8>,
+    /// Pixels.
+    pub width: u32,
+    /// Pixels.
+    pub height: u32,
+}
+
+/// Draws `drawing` into a PNG at `path` (layout in the module docs): `2 · panel_px` pixels
+/// wide, and as high plus the legend strip.
 ///
 /// # Errors
 /// As [`render_registration_rgb`], and [`RenderError::Draw`] when the file cannot be written.
 pub fn render_registration(
-    ref_points: &[[f32; 3]],
-    src_points: &[[f32; 3]],
-    ref_from_src: &Isometry3<f64>,
-    correspondences: Option<&CorrespondencePoints>,
+    drawing: &Drawing<'_>,
     config: &RenderConfig,
     path: &Path,
 ) -> Result<(), RenderError> {
-    let (pixels, side) = render_registration_rgb(
-        ref_points,
-        src_points,
-        ref_from_src,
-        correspondences,
-        config,
-    )?;
+    let image = render_registration_rgb(drawing, config)?;
     let draw_error = |reason: String| RenderError::Draw {
         path: path.display().to_string(),
         reason,
     };
-    let mut file = BitMapBackend::new(path, (side, side));
-    file.blit_bitmap((0, 0), (side, side), &pixels)
+    let size = (image.width, image.height);
+    let mut file = BitMapBackend::new(path, size);
+    file.blit_bitmap((0, 0), size, &image.pixels)
         .map_err(|e| draw_error(e.to_string()))?;
     file.present().map_err(|e| draw_error(e.to_string()))
 }
 
-/// [`render_registration`] into memory: row-major RGB bytes of a square image, and its side in
-/// pixels.
+/// Whether the embedded font is registered with plotters (once per process).
+fn font_ready() -> bool {
+    static FONT: OnceLock<bool> = OnceLock::new();
+    *FONT.get_or_init(|| {
+        plotters::style::register_font("sans-serif", FontStyle::Normal, dejavu::sans::regular())
+            .is_ok()
+    })
+}
+
+/// Text size of the legend strip: readable at the default panel, never below 10 px.
+fn font_px(config: &RenderConfig) -> u32 {
+    (config.panel_px / 24).max(10)
+}
+
+/// Height of the legend strip for `lines` caption lines (0 without a legend).
+fn strip_px(config: &RenderConfig, lines: usize) -> u32 {
+    if config.legend {
+        let lines = u32::try_from(lines).unwrap_or(u32::MAX).saturating_add(1);
+        lines.saturating_mul(font_px(config) * 3 / 2) + font_px(config) / 2
+    } else {
+        0
+    }
+}
+
+/// The legend (a swatch and a name per colour) and the caption lines, from the strip's top.
+fn draw_strip<DB: DrawingBackend>(
+    area: &DrawingArea<DB, plotters::coord::Shift>,
+    config: &RenderConfig,
+    with_matches: bool,
+    caption: &[String],
+) -> Result<(), DrawingAreaErrorKind<DB::ErrorType>> {
+    let px = font_px(config);
+    let line_h = (px * 3 / 2) as i32;
+    let style = ("sans-serif", px).into_font().color(&BLACK);
+    let mut entries = vec![(REF_RGB, "ref"), (SRC_RGB, "src")];
+    if with_matches {
+        entries.extend([
+            (AGREE_RGB, "match agrees with the estimate"),
+            (DISAGREE_RGB, "match disagrees"),
+        ]);
+    }
+    let mut x = (px / 2) as i32;
+    let y = (px / 2) as i32;
+    for ((r, g, b), name) in entries {
+        let side = px as i32 * 3 / 4;
+        let top = y + (px as i32 - side) / 2;
+        area.draw(&Rectangle::new(
+            [(x, top), (x + side, top + side)],
+            RGBColor(r, g, b).filled(),
+        ))?;
+        x += side + (px / 3) as i32;
+        area.draw_text(name, &style, (x, y))?;
+        let (width, _) = area.estimate_text_size(name, &style)?;
+        x += width as i32 + px as i32;
+    }
+    for (k, line) in caption.iter().enumerate() {
+        let row = i32::try_from(k + 1).unwrap_or(i32::MAX);
+        area.draw_text(line, &style, ((px / 2) as i32, y + row * line_h))?;
+    }
+    Ok(())
+}
+
+/// [`render_registration`] into memory.
 ///
 /// # Errors
 /// [`RenderError::EmptyCloud`] for an empty cloud, [`RenderError::InvalidConfig`] for a panel
 /// size outside 16..=4096, [`RenderError::Draw`] when drawing fails.
 pub fn render_registration_rgb(
-    ref_points: &[[f32; 3]],
-    src_points: &[[f32; 3]],
-    ref_from_src: &Isometry3<f64>,
-    correspondences: Option<&CorrespondencePoints>,
+    drawing: &Drawing<'_>,
     config: &RenderConfig,
-) -> Result<(Vec<u8>, u32), RenderError> {
-    if ref_points.is_empty() {
+) -> Result<Image, RenderError> {
+    if drawing.ref_points.is_empty() {
         return Err(RenderError::EmptyCloud { what: "ref" });
     }
-    if src_points.is_empty() {
+    if drawing.src_points.is_empty() {
         return Err(RenderError::EmptyCloud { what: "src" });
     }
     if !(16..=4096).contains(&config.panel_px) {
@@ -259,15 +381,16 @@ pub fn render_registration_rgb(
         path: "image buffer".into(),
         reason,
     };
+    let ref_from_src = drawing.ref_from_src;
     let place =
         |p: &Vector3<f64>| ref_from_src.transform_vector(p) + ref_from_src.translation.vector;
-    let ref_world: Vec<Vector3<f64>> = stride_sample(ref_points, config.max_points)
+    let ref_world: Vec<Vector3<f64>> = stride_sample(drawing.ref_points, config.max_points)
         .map(to_vector)
         .collect();
-    let src_world: Vec<Vector3<f64>> = stride_sample(src_points, config.max_points)
+    let src_world: Vec<Vector3<f64>> = stride_sample(drawing.src_points, config.max_points)
         .map(to_vector)
         .collect();
-    let matches: Vec<(Vector3<f64>, Vector3<f64>, bool)> = match correspondences {
+    let matches: Vec<(Vector3<f64>, Vector3<f64>, bool)> = match drawing.correspondences {
         Some(c) if config.correspondences => {
             let pairs: Vec<_> = c.ref_points.iter().zip(&c.src_points).collect();
             let step = pairs
@@ -287,12 +410,20 @@ pub fn render_registration_rgb(
         _ => Vec::new(),
     };
 
-    let side = 2 * config.panel_px;
-    let mut pixels = vec![0u8; (side * side * 3) as usize];
+    let legend = config.legend && font_ready();
+    let width = 2 * config.panel_px;
+    let strip = if legend {
+        strip_px(config, drawing.caption.len())
+    } else {
+        0
+    };
+    let height = width + strip;
+    let mut pixels = vec![0u8; (width * height * 3) as usize];
     {
-        let root = BitMapBackend::with_buffer(&mut pixels, (side, side)).into_drawing_area();
+        let root = BitMapBackend::with_buffer(&mut pixels, (width, height)).into_drawing_area();
         root.fill(&WHITE).map_err(|e| draw_error(e.to_string()))?;
-        let areas = root.split_evenly((2, 2));
+        let (panels, below) = root.split_vertically(width);
+        let areas = panels.split_evenly((2, 2));
         for (row, aligned) in [false, true].into_iter().enumerate() {
             for (col, view) in views().iter().enumerate() {
                 let panel = Panel {
@@ -314,9 +445,17 @@ pub fn render_registration_rgb(
                     .map_err(|e| draw_error(e.to_string()))?;
             }
         }
+        if legend {
+            draw_strip(&below, config, !matches.is_empty(), drawing.caption)
+                .map_err(|e| draw_error(e.to_string()))?;
+        }
         root.present().map_err(|e| draw_error(e.to_string()))?;
     }
-    Ok((pixels, side))
+    Ok(Image {
+        pixels,
+        width,
+        height,
+    })
 }
 
 /// An SVG plot of success against overlap: one mark per trial (success at 1, failure at 0) and
@@ -395,13 +534,42 @@ mod tests {
             .collect()
     }
 
-    /// How many pixels of the quadrant (`row`, `col`) have exactly colour `rgb`.
-    fn count(pixels: &[u8], side: u32, row: u32, col: u32, rgb: (u8, u8, u8)) -> usize {
-        let half = side / 2;
-        (row * half..(row + 1) * half)
-            .flat_map(|y| (col * half..(col + 1) * half).map(move |x| (y * side + x) as usize * 3))
-            .filter(|&i| (pixels[i], pixels[i + 1], pixels[i + 2]) == rgb)
+    /// How many pixels of the panel (`row`, `col`) have exactly colour `rgb`.
+    fn count(image: &Image, row: u32, col: u32, rgb: (u8, u8, u8)) -> usize {
+        let half = image.width / 2;
+        count_in(
+            image,
+            row * half..(row + 1) * half,
+            col * half..(col + 1) * half,
+            rgb,
+        )
+    }
+
+    /// How many pixels in the rows `ys` and columns `xs` have exactly colour `rgb`.
+    fn count_in(
+        image: &Image,
+        ys: std::ops::Range<u32>,
+        xs: std::ops::Range<u32>,
+        rgb: (u8, u8, u8),
+    ) -> usize {
+        let p = &image.pixels;
+        ys.flat_map(|y| xs.clone().map(move |x| (y * image.width + x) as usize * 3))
+            .filter(|&i| (p[i], p[i + 1], p[i + 2]) == rgb)
             .count()
+    }
+
+    fn drawing<'a>(
+        ref_points: &'a [[f32; 3]],
+        src_points: &'a [[f32; 3]],
+        ref_from_src: &'a Isometry3<f64>,
+    ) -> Drawing<'a> {
+        Drawing {
+            ref_points,
+            src_points,
+            ref_from_src,
+            correspondences: None,
+            caption: &[],
+        }
     }
 
     #[test]
@@ -417,25 +585,70 @@ mod tests {
         let ref_from_src = Isometry3::translation(-2.0, 0.0, 0.0);
         let config = RenderConfig {
             panel_px: 64,
+            legend: false,
             ..RenderConfig::default()
         };
-        let (pixels, side) =
-            render_registration_rgb(&ref_points, &src_points, &ref_from_src, None, &config)
+        let image =
+            render_registration_rgb(&drawing(&ref_points, &src_points, &ref_from_src), &config)
                 .unwrap();
-        assert_eq!(side, 128);
-        let before_ref = count(&pixels, side, 0, 0, REF_RGB);
-        let before_src = count(&pixels, side, 0, 0, SRC_RGB);
+        assert_eq!((image.width, image.height), (128, 128));
+        let before_ref = count(&image, 0, 0, REF_RGB);
+        let before_src = count(&image, 0, 0, SRC_RGB);
         assert!(
             before_ref > 50 && before_src > 50,
             "{before_ref} {before_src}"
         );
-        assert_eq!(count(&pixels, side, 1, 0, REF_RGB), 0);
-        assert!(count(&pixels, side, 1, 0, SRC_RGB) > 50);
+        assert_eq!(count(&image, 1, 0, REF_RGB), 0);
+        assert!(count(&image, 1, 0, SRC_RGB) > 50);
         // A wrong estimate leaves ref visible after.
         let wrong = Isometry3::translation(-1.0, 0.0, 0.0);
-        let (pixels, _) =
-            render_registration_rgb(&ref_points, &src_points, &wrong, None, &config).unwrap();
-        assert!(count(&pixels, side, 1, 0, REF_RGB) > 50);
+        let image =
+            render_registration_rgb(&drawing(&ref_points, &src_points, &wrong), &config).unwrap();
+        assert!(count(&image, 1, 0, REF_RGB) > 50);
+    }
+
+    #[test]
+    fn the_strip_holds_the_legend_and_one_row_of_text_per_caption_line() {
+        let ref_points = plane(20, 1.0);
+        let src_points = plane(20, 1.5);
+        let shift = Isometry3::translation(0.0, 0.0, -0.5);
+        let config = RenderConfig::default();
+        let dark = |image: &Image, ys: std::ops::Range<u32>| {
+            let p = &image.pixels;
+            ys.flat_map(|y| (0..image.width).map(move |x| (y * image.width + x) as usize * 3))
+                .filter(|&i| p[i] < 100 && p[i + 1] < 100 && p[i + 2] < 100)
+                .count()
+        };
+        let bare =
+            render_registration_rgb(&drawing(&ref_points, &src_points, &shift), &config).unwrap();
+        let lines = [
+            "first line".to_string(),
+            "RRE 1.00°, RTE 0.010 m".to_string(),
+        ];
+        let captioned = render_registration_rgb(
+            &Drawing {
+                caption: &lines,
+                ..drawing(&ref_points, &src_points, &shift)
+            },
+            &config,
+        )
+        .unwrap();
+        let side = 2 * config.panel_px;
+        let line_h = font_px(&config) * 3 / 2;
+        assert_eq!(bare.height, side + strip_px(&config, 0));
+        assert_eq!(captioned.height, bare.height + 2 * line_h);
+        // The legend row: the two cloud swatches, the names in dark text; no match swatches
+        // when no correspondences are drawn.
+        let legend = side..side + line_h;
+        assert!(count_in(&bare, legend.clone(), 0..side, REF_RGB) > 20);
+        assert!(count_in(&bare, legend.clone(), 0..side, SRC_RGB) > 20);
+        assert_eq!(count_in(&bare, legend.clone(), 0..side, AGREE_RGB), 0);
+        assert!(dark(&bare, legend) > 10);
+        // Each caption line's row has text.
+        for k in 1..=2 {
+            let row = side + k * line_h..side + (k + 1) * line_h;
+            assert!(dark(&captioned, row) > 10, "caption line {k} is blank");
+        }
     }
 
     #[test]
@@ -453,21 +666,20 @@ mod tests {
             panel_px: 64,
             ..RenderConfig::default()
         };
-        render_registration(
-            &ref_points,
-            &src_points,
-            &shift,
-            Some(&matches),
-            &config,
-            &path,
-        )
-        .unwrap();
+        let with_matches = Drawing {
+            correspondences: Some(&matches),
+            ..drawing(&ref_points, &src_points, &shift)
+        };
+        render_registration(&with_matches, &config, &path).unwrap();
         let bytes = std::fs::read(&path).unwrap();
         assert_eq!(&bytes[1..4], b"PNG");
         // The IHDR chunk holds width and height (big-endian) at bytes 16..24.
         assert_eq!(u32::from_be_bytes(bytes[16..20].try_into().unwrap()), 128);
-        assert_eq!(u32::from_be_bytes(bytes[20..24].try_into().unwrap()), 128);
-        let empty = render_registration(&[], &src_points, &shift, None, &config, &path);
+        assert_eq!(
+            u32::from_be_bytes(bytes[20..24].try_into().unwrap()),
+            128 + strip_px(&config, 0)
+        );
+        let empty = render_registration(&drawing(&[], &src_points, &shift), &config, &path);
         assert!(matches!(
             empty,
             Err(RenderError::EmptyCloud { what: "ref" })
@@ -477,9 +689,39 @@ mod tests {
             ..config
         };
         assert!(matches!(
-            render_registration(&ref_points, &src_points, &shift, None, &tiny, &path),
+            render_registration(&drawing(&ref_points, &src_points, &shift), &tiny, &path),
             Err(RenderError::InvalidConfig(_))
         ));
+    }
+
+    #[test]
+    fn the_caption_names_the_chosen_hypothesis_and_the_errors() {
+        let gt = Isometry3::translation(0.0, 0.0, 0.1);
+        let result = RegistrationResult {
+            ref_from_src: Isometry3::identity(),
+            method: "auto".into(),
+            num_correspondences: 40,
+            inlier_ratio: 0.25,
+            timings_ms: std::collections::BTreeMap::new(),
+            reliable: true,
+            warnings: Vec::new(),
+            fitness: 0.5,
+            inlier_rmse_m: 0.01,
+            voxel_size_m: 0.025,
+            voxel_size_source: se3et_registration::pipeline::VoxelSource::Auto,
+            scale_factor: 1.0,
+            plausibility: None,
+            correspondences: None,
+            hypotheses: Vec::new(),
+        };
+        let lines = caption(&result, Some(&gt));
+        assert_eq!(lines.len(), 2);
+        assert_eq!(
+            lines[0],
+            "auto: fitness 0.50, inliers 25 % of 40 matches, reliable"
+        );
+        assert_eq!(lines[1], "against the ground truth: RRE 0.00°, RTE 0.100 m");
+        assert_eq!(caption(&result, None).len(), 1);
     }
 
     #[test]

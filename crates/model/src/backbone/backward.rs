@@ -9,10 +9,8 @@ use burn::prelude::*;
 use faer::{MatMut, MatRef};
 use rayon::prelude::*;
 
-use super::blocks::{GROUP_NORM_EPS, GroupNormParams};
-use super::conv::{CHUNK_FLOATS, Contraction, convolve};
 use super::geometry::ConvGeometry;
-use super::host;
+use super::host::{self, CHUNK_FLOATS, Contraction, GROUP_NORM_EPS, convolve};
 use super::tables::{NUM_ANCHORS, NUM_KERNEL_POINTS};
 use crate::backward::{FusedOp, apply};
 use crate::host::{HostView, from_host, matmul_views, zeroed};
@@ -468,18 +466,14 @@ impl FusedOp<3> for GroupNormOp {
 /// `x`: `(M, C)` -> `(M, C)`.
 pub(super) fn group_norm(
     x: Tensor<2>,
-    params: &GroupNormParams,
+    [weight, bias]: [Tensor<1>; 2],
     groups: usize,
     slope: Option<f32>,
 ) -> Tensor<2> {
     let [_, c] = x.dims();
     apply(
         GroupNormOp { groups, slope },
-        [
-            x,
-            params.weight.val().reshape([1, c]),
-            params.bias.val().reshape([1, c]),
-        ],
+        [x, weight.reshape([1, c]), bias.reshape([1, c])],
     )
 }
 

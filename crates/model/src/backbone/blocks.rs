@@ -6,11 +6,11 @@ use burn::nn::{Linear, LinearConfig};
 use burn::prelude::*;
 use burn::tensor::Int;
 
-use super::conv::{KpConvInterSo3Block, WeightParametrization};
+use super::conv::{KpConvInterSo3, KpConvInterSo3Config, WeightParametrization};
 use super::geometry::ConvGeometry;
+use crate::profile::span;
 
-/// GroupNorm epsilon of the official code (`nn.GroupNorm` default).
-pub const GROUP_NORM_EPS: f64 = 1e-5;
+pub use super::host::GROUP_NORM_EPS;
 /// Negative slope of every LeakyReLU in the backbone.
 pub const LEAKY_RELU_SLOPE: f64 = 0.1;
 
@@ -51,7 +51,12 @@ fn group_norm_rows(
     let [m, c] = x.dims();
     if crate::host::trainable(&x) {
         let slope = leaky.then_some(LEAKY_RELU_SLOPE as f32);
-        return super::backward::group_norm(x, params, num_groups, slope);
+        return super::backward::group_norm(
+            x,
+            [params.weight.val(), params.bias.val()],
+            num_groups,
+            slope,
+        );
     }
     if crate::host::enabled(&x) {
         use crate::host::HostView;
@@ -214,6 +219,45 @@ impl SimpleBlockEpn {
     }
 }
 
+/// `KPConvInterSO3Block`: convolution, GroupNorm over (channels, anchors, points), LeakyReLU(0.1).
+#[derive(Module, Debug)]
+pub struct KpConvInterSo3Block {
+    /// The convolution (`interso3.conv`).
+    pub conv: KpConvInterSo3,
+    /// The normalisation (`interso3.norm`).
+    pub norm: GroupNormEpn,
+}
+
+impl KpConvInterSo3Block {
+    /// Builds the block.
+    pub fn new(
+        in_dim: usize,
+        out_dim: usize,
+        group_norm: usize,
+        parametrization: WeightParametrization,
+        device: &Device,
+    ) -> Self {
+        Self {
+            conv: KpConvInterSo3Config {
+                in_dim,
+                out_dim,
+                parametrization,
+            }
+            .init(device),
+            norm: GroupNormEpn::new(group_norm, out_dim, device),
+        }
+    }
+
+    /// Conv -> GN -> LeakyReLU.
+    ///
+    /// # Shapes
+    /// `x`: `(S, 6, Cin)` -> `(P, 6, Cout)`.
+    pub fn forward(&self, x: Tensor<3>, geometry: &ConvGeometry) -> Tensor<3> {
+        let y = span("kpconv", || self.conv.forward(x, geometry));
+        span("norm", || self.norm.forward_leaky(y))
+    }
+}
+
 /// `ResnetBottleneckBlockEPN` (`resnetb` / `resnetb_strided`), mid width `out / 4`.
 #[derive(Module, Debug)]
 pub struct ResnetBottleneckBlockEpn {
@@ -256,20 +300,22 @@ impl ResnetBottleneckBlockEpn {
     /// # Shapes
     /// `x`: `(S, 6, Cin)` -> `(P, 6, Cout)`; for a non-strided block `P = S`.
     pub fn forward(&self, x: Tensor<3>, geometry: &ConvGeometry) -> Tensor<3> {
-        let y = self.unary1.forward(x.clone());
-        let y = self.interso3.forward(y, geometry);
-        let y = self.norm.forward_leaky(y);
-        let y = self.unary2.forward(y);
-        let skip = if self.strided {
-            max_pool(x, geometry)
-        } else {
-            x
-        };
-        let shortcut = match &self.skip_conv {
-            Some(conv) => conv.forward(skip),
-            None => skip,
-        };
-        residual_join(y, shortcut)
+        let y = span("unary1", || self.unary1.forward(x.clone()));
+        let y = span("interso3", || self.interso3.forward(y, geometry));
+        let y = span("norm", || self.norm.forward_leaky(y));
+        let y = span("unary2", || self.unary2.forward(y));
+        let shortcut = span("shortcut", || {
+            let skip = if self.strided {
+                max_pool(x, geometry)
+            } else {
+                x
+            };
+            match &self.skip_conv {
+                Some(conv) => conv.forward(skip),
+                None => skip,
+            }
+        });
+        span("join", || residual_join(y, shortcut))
     }
 }
 
@@ -312,8 +358,8 @@ pub fn max_pool(x: Tensor<3>, geometry: &ConvGeometry) -> Tensor<3> {
     }
     if crate::host::enabled(&x) {
         let device = x.device();
-        let (pooled, _) =
-            super::host::max_pool(crate::host::HostView::new(&x).values(), a * c, geometry);
+        let pooled =
+            super::host::max_pool_values(crate::host::HostView::new(&x).values(), a * c, geometry);
         return crate::host::from_host(pooled, [geometry.num_queries, a, c], &device);
     }
     let n = geometry.num_neighbors;
@@ -324,7 +370,7 @@ pub fn max_pool(x: Tensor<3>, geometry: &ConvGeometry) -> Tensor<3> {
         ],
         0,
     );
-    let chunk = (super::conv::CHUNK_FLOATS / (n * a * c)).max(1);
+    let chunk = (super::host::CHUNK_FLOATS / (n * a * c)).max(1);
     let mut outputs = Vec::new();
     let mut start = 0;
     while start < geometry.num_queries {

@@ -5,21 +5,12 @@ use burn::prelude::*;
 use burn::tensor::{Distribution, Int, TensorData};
 use serde::{Deserialize, Serialize};
 
-use super::blocks::GroupNormEpn;
 use super::geometry::ConvGeometry;
-use super::host;
+use super::host::{CHUNK_FLOATS, Contraction, convolve};
 use super::tables::{
     NUM_ANCHORS, NUM_JOINT_ORBITS, NUM_KERNEL_ORBITS, NUM_KERNEL_POINTS, WeightRows,
 };
 
-/// Largest number of floats of the gathered neighbour features held at once; the queries are
-/// processed in chunks of this size so memory stays bounded on large clouds.
-pub(crate) const CHUNK_FLOATS: usize = 1 << 23;
-/// Largest weight (floats) the fused path applies per tile of queries: it stays in the L2
-/// cache beside the tile (1 MiB).
-const TILED_WEIGHT_FLOATS: usize = 1 << 18;
-/// Floats of weight-row sums per tile of queries (512 KiB).
-const TILE_FLOATS: usize = 1 << 17;
 /// Up to this many input channels the fused path multiplies the gathered features by the
 /// expanded weight instead: for the first layer (Cin = 1) the weight-row sums are mostly
 /// loop overhead.
@@ -197,8 +188,8 @@ impl KpConvInterSo3 {
     }
 
     /// The fused-kernel path of [`Self::forward`] (see [`crate::host`]): for a few input
-    /// channels, the gathered features times the expanded weight ([`host::convolve_expanded`]);
-    /// otherwise the weight-row sums `G` of the gathered features ([`host::orbit_sums`]), then
+    /// channels, the gathered features times the expanded weight ([`super::host::convolve_expanded`]);
+    /// otherwise the weight-row sums `G` of the gathered features ([`super::host::orbit_sums`]), then
     /// the GEMM `(P · 6, rows · Cin) × (rows · Cin, Cout)` against the parameter itself; the depth is
     /// 27 · Cin (36 · Cin for `Reference`) instead of 90 · Cin. On the training path
     /// ([`crate::host::trainable`]) the same kernels run as one autodiff node with a
@@ -228,89 +219,5 @@ impl KpConvInterSo3 {
         let out = convolve(x.values(), cin, weight.values(), &contraction, geometry);
         let shape = [geometry.num_queries, NUM_ANCHORS, self.out_dim()];
         crate::host::from_host(out, shape, &device)
-    }
-}
-
-/// How the fused convolution contracts the gathered features with its weight.
-#[derive(Debug, Clone)]
-pub(super) enum Contraction {
-    /// The gathered features `F` (`(15 · 6 · Cin)` per query) times the expanded weight `W_g`
-    /// (`(15 · 6 · Cin, 6 · Cout)`).
-    Expanded,
-    /// The weight-row sums `G` (`(6, rows · Cin)` per query) times the parameter
-    /// (`(rows · Cin, Cout)`).
-    Sums(WeightRows),
-}
-
-/// The fused convolution on host buffers: [`host::convolve_expanded`], or for the row sums a
-/// weight that fits in cache applied per tile of queries while their `G` is still in cache
-/// ([`host::convolve_tiled`]), a larger one per chunk of queries by one parallel GEMM
-/// ([`host::convolve_chunked`]).
-///
-/// # Shapes
-/// - `x`: `(S, 6, Cin)` row-major;
-/// - `weight`: `W_g` or the parameter, as `contraction` says, row-major;
-/// - returns `(P, 6, Cout)` row-major.
-pub(super) fn convolve(
-    x: &[f32],
-    cin: usize,
-    weight: &[f32],
-    contraction: &Contraction,
-    geometry: &ConvGeometry,
-) -> Vec<f32> {
-    match contraction {
-        Contraction::Expanded => {
-            let per_tile = (TILE_FLOATS / (NUM_KERNEL_POINTS * NUM_ANCHORS * cin)).max(1);
-            host::convolve_expanded(x, cin, weight, geometry, per_tile)
-        }
-        Contraction::Sums(rows) => {
-            let depth = rows.num_rows * cin;
-            if weight.len() <= TILED_WEIGHT_FLOATS {
-                let per_tile = (TILE_FLOATS / (NUM_ANCHORS * depth)).max(1);
-                host::convolve_tiled(x, cin, weight, geometry, rows, per_tile)
-            } else {
-                let per_chunk =
-                    (CHUNK_FLOATS / (NUM_ANCHORS * depth)).clamp(1, geometry.num_queries.max(1));
-                host::convolve_chunked(x, cin, weight, geometry, rows, per_chunk)
-            }
-        }
-    }
-}
-
-/// `KPConvInterSO3Block`: convolution, GroupNorm over (channels, anchors, points), LeakyReLU(0.1).
-#[derive(Module, Debug)]
-pub struct KpConvInterSo3Block {
-    /// The convolution (`interso3.conv`).
-    pub conv: KpConvInterSo3,
-    /// The normalisation (`interso3.norm`).
-    pub norm: GroupNormEpn,
-}
-
-impl KpConvInterSo3Block {
-    /// Builds the block.
-    pub fn new(
-        in_dim: usize,
-        out_dim: usize,
-        group_norm: usize,
-        parametrization: WeightParametrization,
-        device: &Device,
-    ) -> Self {
-        Self {
-            conv: KpConvInterSo3Config {
-                in_dim,
-                out_dim,
-                parametrization,
-            }
-            .init(device),
-            norm: GroupNormEpn::new(group_norm, out_dim, device),
-        }
-    }
-
-    /// Conv -> GN -> LeakyReLU.
-    ///
-    /// # Shapes
-    /// `x`: `(S, 6, Cin)` -> `(P, 6, Cout)`.
-    pub fn forward(&self, x: Tensor<3>, geometry: &ConvGeometry) -> Tensor<3> {
-        self.norm.forward_leaky(self.conv.forward(x, geometry))
     }
 }

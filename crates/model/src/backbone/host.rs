@@ -10,6 +10,16 @@ use super::tables::{NUM_ANCHORS, NUM_KERNEL_POINTS, WeightRows};
 
 /// Queries per rayon task (the per-query work is 10–100 µs).
 pub(super) const QUERIES_PER_TASK: usize = 16;
+/// Largest number of floats of the gathered neighbour features held at once; the queries are
+/// processed in chunks of this size so memory stays bounded on large clouds.
+pub(crate) const CHUNK_FLOATS: usize = 1 << 23;
+/// Largest weight (floats) the fused path applies per tile of queries: it stays in the L2
+/// cache beside the tile (1 MiB).
+const TILED_WEIGHT_FLOATS: usize = 1 << 18;
+/// Floats of weight-row sums per tile of queries (512 KiB).
+const TILE_FLOATS: usize = 1 << 17;
+/// GroupNorm epsilon of the official code (`nn.GroupNorm` default).
+pub const GROUP_NORM_EPS: f64 = 1e-5;
 /// Rows per partial sum of the GroupNorm statistics; partials are added in order, so the
 /// result does not depend on the thread count.
 const ROWS_PER_PARTIAL: usize = 4096;
@@ -247,6 +257,83 @@ pub fn convolve_expanded(
     out
 }
 
+/// How the fused convolution contracts the gathered features with its weight.
+#[derive(Debug, Clone)]
+pub(crate) enum Contraction {
+    /// The gathered features `F` (`(15 · 6 · Cin)` per query) times the expanded weight `W_g`
+    /// (`(15 · 6 · Cin, 6 · Cout)`).
+    Expanded,
+    /// The weight-row sums `G` (`(6, rows · Cin)` per query) times the parameter
+    /// (`(rows · Cin, Cout)`).
+    Sums(WeightRows),
+}
+
+/// The fused convolution on host buffers: [`convolve_expanded`], or for the row sums a
+/// weight that fits in cache applied per tile of queries while their `G` is still in cache
+/// ([`convolve_tiled`]), a larger one per chunk of queries by one parallel GEMM
+/// ([`convolve_chunked`]).
+///
+/// # Shapes
+/// - `x`: `(S, 6, Cin)` row-major;
+/// - `weight`: `W_g` or the parameter, as `contraction` says, row-major;
+/// - returns `(P, 6, Cout)` row-major.
+pub(crate) fn convolve(
+    x: &[f32],
+    cin: usize,
+    weight: &[f32],
+    contraction: &Contraction,
+    geometry: &ConvGeometry,
+) -> Vec<f32> {
+    if crate::profile::enabled() {
+        count_arithmetic(cin, weight.len(), contraction, geometry);
+    }
+    match contraction {
+        Contraction::Expanded => {
+            let per_tile = (TILE_FLOATS / (NUM_KERNEL_POINTS * NUM_ANCHORS * cin)).max(1);
+            convolve_expanded(x, cin, weight, geometry, per_tile)
+        }
+        Contraction::Sums(rows) => {
+            let depth = rows.num_rows * cin;
+            if weight.len() <= TILED_WEIGHT_FLOATS {
+                let per_tile = (TILE_FLOATS / (NUM_ANCHORS * depth)).max(1);
+                convolve_tiled(x, cin, weight, geometry, rows, per_tile)
+            } else {
+                let per_chunk =
+                    (CHUNK_FLOATS / (NUM_ANCHORS * depth)).clamp(1, geometry.num_queries.max(1));
+                convolve_chunked(x, cin, weight, geometry, rows, per_chunk)
+            }
+        }
+    }
+}
+
+/// Counts the arithmetic of [`convolve`] in the open profile span: the gather (a multiply-add
+/// per non-zero influence and input channel of each anchor), the weight-row sums (an add per
+/// (kernel point, anchor) pair beyond the first of its row) and the GEMM.
+fn count_arithmetic(
+    cin: usize,
+    weight_len: usize,
+    contraction: &Contraction,
+    geometry: &ConvGeometry,
+) {
+    let nonzero = geometry.influence.iter().filter(|&&w| w != 0.0).count();
+    let (p, a) = (geometry.num_queries, NUM_ANCHORS);
+    let gather = 2.0 * nonzero as f64 * (a * cin) as f64;
+    match contraction {
+        Contraction::Expanded => {
+            let depth = NUM_KERNEL_POINTS * a * cin;
+            crate::profile::gemm([p, depth, weight_len / depth], true, 1);
+            crate::profile::flops(gather);
+        }
+        Contraction::Sums(rows) => {
+            let depth = rows.num_rows * cin;
+            crate::profile::gemm([p * a, depth, weight_len / depth], true, 1);
+            let pairs = NUM_KERNEL_POINTS * a * a;
+            let sums = (pairs - a * rows.num_rows) as f64 * (p * cin) as f64;
+            crate::profile::flops(gather + sums);
+        }
+    }
+}
+
 /// Max over each query's neighbours, a zero row standing for the sentinel (the official
 /// `max_pool` pads with zeros), and the support row each maximum came from (the first on ties;
 /// the sentinel `S` for the zero row).
@@ -275,6 +362,28 @@ pub fn max_pool(x: &[f32], width: usize, geometry: &ConvGeometry) -> (Vec<f32>, 
             }
         });
     (out, sources)
+}
+
+/// The maxima of [`max_pool`] without their sources (the inference path needs no backward):
+/// without the argmax bookkeeping the loop over channels vectorises.
+///
+/// # Shapes
+/// - `x`: `(S, width)` row-major;
+/// - returns `(P, width)`.
+pub fn max_pool_values(x: &[f32], width: usize, geometry: &ConvGeometry) -> Vec<f32> {
+    let n = geometry.num_neighbors;
+    let mut out = vec![f32::NEG_INFINITY; geometry.num_queries * width];
+    out.par_chunks_mut(width)
+        .zip(geometry.neighbors.par_chunks(n))
+        .for_each(|(o, row)| {
+            for &s in row {
+                match x.get(s * width..(s + 1) * width) {
+                    Some(xs) => o.iter_mut().zip(xs).for_each(|(m, &v)| *m = m.max(v)),
+                    None => o.iter_mut().for_each(|m| *m = m.max(0.0)),
+                }
+            }
+        });
+    out
 }
 
 /// Per-channel `Σ_rows term(x[row, c], centre[c])` in `f64`, in fixed row blocks added in order
@@ -368,4 +477,47 @@ pub fn add_leaky(x: &mut [f32], y: &[f32], slope: f32) {
                 *a = s.max(s * slope);
             }
         });
+}
+
+#[cfg(test)]
+mod tests {
+    use burn::tensor::Device;
+
+    use super::*;
+    use crate::backbone::NeighborIndices;
+
+    #[test]
+    fn max_pool_values_are_the_maxima_of_max_pool() {
+        // 40 support rows, 25 queries of 7 neighbours, some the sentinel (40); values of both
+        // signs, so the sentinel's zero wins some channels and loses others.
+        let (support, queries, n, width) = (40usize, 25usize, 7usize, 12usize);
+        let mut state = 12345u64;
+        let mut next = || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (state >> 33) as usize
+        };
+        let neighbors = NeighborIndices {
+            num_rows: queries,
+            num_cols: n,
+            indices: (0..queries * n).map(|_| next() % (support + 1)).collect(),
+            sentinel: support,
+        };
+        let x: Vec<f32> = (0..support * width)
+            .map(|_| (next() % 2001) as f32 / 1000.0 - 1.2)
+            .collect();
+        let points: Vec<[f32; 3]> = (0..support).map(|i| [i as f32 * 0.01, 0.0, 0.0]).collect();
+        let geometry = ConvGeometry::new(
+            &points[..queries],
+            &points,
+            &neighbors,
+            0.05,
+            0.04,
+            &Device::flex(),
+        )
+        .expect("geometry");
+        let (expected, _) = max_pool(&x, width, &geometry);
+        assert_eq!(max_pool_values(&x, width, &geometry), expected);
+    }
 }

@@ -26,14 +26,16 @@ use burn::prelude::*;
 use burn::tensor::{Int, TensorData};
 use serde::{Deserialize, Serialize};
 
+pub use blocks::KpConvInterSo3Block;
 pub use blocks::{
     GroupNormEpn, GroupNormParams, LastUnaryBlock, ResnetBottleneckBlockEpn, SimpleBlockEpn,
     UnaryBlock, UnaryBlockEpn, max_over_anchors, max_pool, nearest_upsample, residual_join,
 };
-pub use conv::{KpConvInterSo3, KpConvInterSo3Block, KpConvInterSo3Config, WeightParametrization};
+pub use conv::{KpConvInterSo3, KpConvInterSo3Config, WeightParametrization};
 pub use geometry::{ConvGeometry, NeighborIndices};
 
 use crate::ModelError;
+use crate::profile::span;
 
 /// Backbone configuration with the official key names (`backbone.*` of the experiment configs).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -490,7 +492,7 @@ impl E2pn {
                 cfg.input_dim
             )));
         }
-        let geometry = self.geometry(input)?;
+        let geometry = span("geometry", || self.geometry(input))?;
         let device = input.features.device();
 
         // LiftBlockEPN: broadcast the input features to the 6 anchors.
@@ -500,8 +502,8 @@ impl E2pn {
             .reshape([n0, 1, width])
             .repeat_dim(1, tables::NUM_ANCHORS);
         let (g0, _) = &geometry[0];
-        let x = self.encoder1_1.forward(x, g0);
-        let mut x = self.encoder1_2.forward(x, g0);
+        let x = span("encoder1_1", || self.encoder1_1.forward(x, g0));
+        let mut x = span("encoder1_2", || self.encoder1_2.forward(x, g0));
         let mut stage_equivariant = vec![x.clone()];
         let mut stages = vec![
             [&self.encoder2_1, &self.encoder2_2, &self.encoder2_3],
@@ -517,9 +519,10 @@ impl E2pn {
             let into = into
                 .as_ref()
                 .expect("stages after the first have a strided geometry");
-            x = strided.forward(x, into);
-            x = second.forward(x, same);
-            x = third.forward(x, same);
+            let name = |block: usize| format!("encoder{}_{block}", i + 2);
+            x = span(&name(1), || strided.forward(x, into));
+            x = span(&name(2), || second.forward(x, same));
+            x = span(&name(3), || third.forward(x, same));
             stage_equivariant.push(x.clone());
         }
         let stage_invariant: Vec<Tensor<2>> = stage_equivariant
@@ -543,23 +546,29 @@ impl E2pn {
         let mut decoder = Vec::new();
         if let Some(decoder4) = &self.decoder4 {
             let up = nearest_upsample(latent, nearest(3));
-            latent = decoder4.forward(crate::host::cat_columns(vec![
-                up,
-                stage_invariant[3].clone(),
-            ]));
+            latent = span("decoder4", || {
+                decoder4.forward(crate::host::cat_columns(vec![
+                    up,
+                    stage_invariant[3].clone(),
+                ]))
+            });
             decoder.push(latent.clone());
         }
         let up = nearest_upsample(latent, nearest(2));
-        latent = self.decoder3.forward(crate::host::cat_columns(vec![
-            up,
-            stage_invariant[2].clone(),
-        ]));
+        latent = span("decoder3", || {
+            self.decoder3.forward(crate::host::cat_columns(vec![
+                up,
+                stage_invariant[2].clone(),
+            ]))
+        });
         decoder.push(latent.clone());
         let up = nearest_upsample(latent, nearest(1));
-        let feats_f = self.decoder2.forward(crate::host::cat_columns(vec![
-            up,
-            stage_invariant[1].clone(),
-        ]));
+        let feats_f = span("decoder2", || {
+            self.decoder2.forward(crate::host::cat_columns(vec![
+                up,
+                stage_invariant[1].clone(),
+            ]))
+        });
         decoder.push(feats_f.clone());
         decoder.reverse();
         Ok(BackboneOutput {

@@ -22,6 +22,7 @@
 //! `q·(W e + b) = (Wᵀq)·e + q·b`.
 
 use crate::host::{linear, softmax_last};
+use crate::profile::matmul;
 use burn::module::Module;
 use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::tensor::activation::{relu, softplus};
@@ -275,6 +276,8 @@ fn geometric_scores_fused(q: &Tensor<4>, proj_p: &Linear, embeddings: &Tensor<3>
         crate::host::HostView::new(embeddings),
     );
     let (q, weight, e) = (q.values(), weight.values(), e.values());
+    crate::profile::gemm([n, c, d], true, h * l);
+    crate::profile::gemm([h * l, d, m], true, n);
     // qp[h, l, n, i] = Σ_j q[l, h, n, j] W[i, h·c + j]
     let mut qp = crate::host::zeroed(h * l * n * d);
     qp.par_chunks_mut(n * d).enumerate().for_each(|(hl, out)| {
@@ -347,7 +350,7 @@ impl TransformerLayer {
             .expect("self-attention layer without proj_p");
         let [l, h, n, c] = q.dims();
         let [_, m, _] = embeddings.dims();
-        let mut scores = q.clone().matmul(k.swap_dims(2, 3));
+        let mut scores = matmul(q.clone(), k.swap_dims(2, 3));
         // q·proj_p(E) = (q W_p)·E + q·b_p.
         scores = scores + geometric_scores(&q, proj_p, &embeddings);
         if let Some(bias) = query_dot_bias(&q, proj_p) {
@@ -421,7 +424,7 @@ impl TransformerLayer {
         }
         let (q, k, v) = (split_heads(q, h), split_heads(k, h), split_heads(v, h));
         let probabilities = softmax_last(self.rpe_scores(q, k, embeddings, equiv));
-        let hidden = merge_heads(probabilities.clone().matmul(v));
+        let hidden = merge_heads(matmul(probabilities.clone(), v));
         (hidden, Some(probabilities))
     }
 
@@ -478,7 +481,7 @@ impl TransformerLayer {
         let c = d / h;
         let q = split_heads(linear(&projections.proj_q, x0).reshape([1, n, d]), h);
         let k = split_heads(linear(&projections.proj_k, x1).reshape([1, m, d]), h);
-        let scores = q.matmul(k.swap_dims(2, 3)) / (c as f64).sqrt();
+        let scores = matmul(q, k.swap_dims(2, 3)) / (c as f64).sqrt();
         softmax_last(scores).reshape([h, n, m])
     }
 
@@ -494,7 +497,7 @@ impl TransformerLayer {
         let [m, _] = x1.dims();
         let probabilities = self.cross_probabilities(x0.clone(), x1.clone());
         let v = split_heads(linear(&projections.proj_v, x1).reshape([1, m, d]), h);
-        let hidden = merge_heads(probabilities.clone().reshape([1, h, n, m]).matmul(v));
+        let hidden = merge_heads(matmul(probabilities.clone().reshape([1, h, n, m]), v));
         (self.finish(x0, hidden.reshape([n, d])), probabilities)
     }
 
@@ -521,9 +524,7 @@ impl TransformerLayer {
             .reshape([a, m, h, c])
             .permute([2, 1, 0, 3])
             .reshape([h, m, a * c]);
-        let hidden = probabilities
-            .clone()
-            .matmul(v)
+        let hidden = matmul(probabilities.clone(), v)
             .reshape([h, n, a, c])
             .permute([2, 1, 0, 3])
             .reshape([a, n, d]);
@@ -551,7 +552,7 @@ impl TransformerLayer {
         let q = heads_first(linear(&projections.proj_q, x0), a, n);
         let k = heads_first(linear(&projections.proj_k, x1.clone()), e, m);
         let v = heads_first(linear(&projections.proj_v, x1), e, m);
-        let scores = q.matmul(k.swap_dims(1, 2)) / (c as f64).sqrt();
+        let scores = matmul(q, k.swap_dims(1, 2)) / (c as f64).sqrt();
         // The mean over heads comes before the non-negative map (reference §4.3 d).
         let mean_heads = scores.clone().mean_dim(0).reshape([a, n, e, m]);
         let positive = match self.attn_r_positive {
@@ -575,9 +576,7 @@ impl TransformerLayer {
         let (a, n, m) = (num_anchors, an / num_anchors, em / e);
         let probabilities = softmax_last(scores.reshape([h, an, e, m])).reshape([h, a, n, e, m]);
         let weighted = probabilities * weights.reshape([1, a, 1, e, 1]);
-        weighted
-            .reshape([h, an, em])
-            .matmul(values)
+        matmul(weighted.reshape([h, an, em]), values)
             .reshape([h, a, n, c])
             .permute([1, 2, 0, 3])
             .reshape([a, n, h * c])

@@ -417,6 +417,9 @@ fn embed_fused(
     reduction: AngleReduction,
 ) -> Vec<f32> {
     let d = distance.width;
+    // Per pair: 1 + k Hermite interpolations (4 multiply-adds per channel) and the reduction.
+    let pairs = d_idx.len() as f64;
+    crate::profile::flops(pairs * (d * (8 * (1 + k) + k)) as f64);
     let scale = match reduction {
         AngleReduction::Max => 1.0,
         AngleReduction::Mean => 1.0 / k as f32,

@@ -18,6 +18,7 @@ pub mod embedding;
 mod rpe_training;
 
 use crate::host::linear;
+use crate::profile::span;
 use burn::module::Module;
 use burn::nn::{Linear, LinearConfig};
 use burn::tensor::{Device, Tensor};
@@ -644,8 +645,8 @@ impl GeometricTransformer {
         self.check_input(&input)?;
         let ref_points = host_points(&input.ref_points, "ref_points")?;
         let src_points = host_points(&input.src_points, "src_points")?;
-        let ref_embedding = self.embedding.forward(&ref_points)?;
-        let src_embedding = self.embedding.forward(&src_points)?;
+        let ref_embedding = span("embedding", || self.embedding.forward(&ref_points))?;
+        let src_embedding = span("embedding", || self.embedding.forward(&src_points))?;
         let (ref_e, ref_eq) = (ref_embedding.embeddings, ref_embedding.equivariant);
         let (src_e, src_eq) = (src_embedding.embeddings, src_embedding.equivariant);
 
@@ -655,11 +656,12 @@ impl GeometricTransformer {
             linear(&self.in_proj, input.src_feats.swap_dims(0, 1)),
         );
         let mut blocks = Vec::with_capacity(self.steps.len());
-        for ((step, layer), &kind) in self
+        for (index, ((step, layer), &kind)) in self
             .steps
             .iter()
             .zip(&self.transformer.layers)
             .zip(&self.config.blocks)
+            .enumerate()
         {
             let mut record = BlockOutput {
                 kind,
@@ -670,7 +672,8 @@ impl GeometricTransformer {
                 ref_weights: None,
                 src_weights: None,
             };
-            state = match (*step, state) {
+            let name = format!("block{index} {}", kind.name());
+            state = span(&name, || match (*step, state) {
                 (
                     Step::SelfEq { pool },
                     State::Equivariant(x0, x1)
@@ -768,7 +771,7 @@ impl GeometricTransformer {
                     State::Invariant(f0, f1)
                 }
                 _ => unreachable!("TransformerConfig::plan admits only consistent block sequences"),
-            };
+            });
             match &state {
                 State::Equivariant(x0, x1) => {
                     record.ref_equivariant = Some(x0.clone());

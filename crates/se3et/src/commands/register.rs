@@ -543,14 +543,15 @@ pub fn report(
             correspondences: !outputs.render_no_correspondences,
             ..se3et::render::RenderConfig::default()
         };
-        se3et::render::render_registration(
-            &ref_cloud.points,
-            &src_cloud.points,
-            &result.ref_from_src,
-            result.correspondences.as_ref(),
-            &config,
-            path,
-        )?;
+        let caption = se3et::render::caption(result, gt);
+        let drawing = se3et::render::Drawing {
+            ref_points: &ref_cloud.points,
+            src_points: &src_cloud.points,
+            ref_from_src: &result.ref_from_src,
+            correspondences: result.correspondences.as_ref(),
+            caption: &caption,
+        };
+        se3et::render::render_registration(&drawing, &config, path)?;
         if let Some(chosen) = result.hypotheses.iter().find(|h| h.chosen) {
             writeln!(
                 out,

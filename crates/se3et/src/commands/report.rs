@@ -9,7 +9,7 @@ use std::path::Path;
 use anyhow::Context;
 use nalgebra::{Isometry3, Matrix3, Matrix4, Rotation3, UnitQuaternion};
 use se3et::PointCloud;
-use se3et::render::{RenderConfig, render_registration, success_overlap_svg};
+use se3et::render::{Drawing, RenderConfig, render_registration, success_overlap_svg};
 
 use super::register::transform_cloud;
 use super::trial::TrialRecord;
@@ -181,37 +181,48 @@ pub fn write(
             .context("the estimate is not a rigid transform")?;
         let ref_moved = transform_cloud(&ref_cloud, &rotation(&record.ref_rotation));
         let src_moved = transform_cloud(&src_cloud, &rotation(&record.src_rotation));
-        render_registration(
-            &ref_moved.points,
-            &src_moved.points,
-            &est,
-            None,
-            &config,
-            &images.join(&name),
-        )?;
+        // Plain text: the picture's caption strip takes it as is, the page escaped.
         let verdict = |r: &TrialRecord| match (&r.error, r.success) {
-            (Some(e), _) => format!("failed: {}", escape(e)),
+            (Some(e), _) => format!("failed: {e}"),
             (None, true) => format!("success, RRE {:.2}°, RTE {:.3} m", r.rre_deg, r.rte_m),
             (None, false) => format!("failure, RRE {:.2}°, RTE {:.3} m", r.rre_deg, r.rte_m),
         };
+        let label = record.pose.as_deref().unwrap_or("");
+        let overlap = record
+            .overlap
+            .map_or("unknown".into(), |o| format!("{o:.2}"));
+        let shows = record
+            .hypotheses
+            .iter()
+            .find(|h| h.chosen)
+            .map(|w| format!("shows the {} hypothesis, score {:.3}", w.source, w.score));
+        let lines: Vec<String> = std::iter::once(format!(
+            "{} {}–{}, overlap {overlap}: {label} {}",
+            record.scene,
+            record.ref_id,
+            record.src_id,
+            verdict(record)
+        ))
+        .chain(shows.clone())
+        .collect();
+        let drawing = Drawing {
+            ref_points: &ref_moved.points,
+            src_points: &src_moved.points,
+            ref_from_src: &est,
+            correspondences: None,
+            caption: &lines,
+        };
+        render_registration(&drawing, &config, &images.join(&name))?;
         let mut caption = format!(
             "{scene} {r}–{s}, overlap {overlap}: <b>{label}</b> {verdict}",
             scene = escape(&record.scene),
             r = record.ref_id,
             s = record.src_id,
-            overlap = record
-                .overlap
-                .map_or("unknown".into(), |o| format!("{o:.2}")),
-            label = escape(record.pose.as_deref().unwrap_or("")),
-            verdict = verdict(record),
+            label = escape(label),
+            verdict = escape(&verdict(record)),
         );
-        if let Some(winner) = record.hypotheses.iter().find(|h| h.chosen) {
-            let _ = write!(
-                caption,
-                " (shows the <code>{}</code> hypothesis, score {:.3})",
-                escape(&winner.source),
-                winner.score
-            );
+        if let Some(shows) = shows {
+            let _ = write!(caption, " ({})", escape(&shows));
         }
         for other in by_pair
             .get(&(record.scene.as_str(), record.ref_id, record.src_id))
@@ -223,12 +234,12 @@ pub fn write(
                 caption,
                 "; {}: {}",
                 escape(other.pose.as_deref().unwrap_or("")),
-                verdict(other)
+                escape(&verdict(other))
             );
         }
         let _ = writeln!(
             figures,
-            "<figure><img src=\"images/{name}\" alt=\"{scene} {r}-{s}\" width=\"480\" height=\"480\">\
+            "<figure><img src=\"images/{name}\" alt=\"{scene} {r}-{s}\" width=\"480\">\
              <figcaption>{caption}</figcaption></figure>",
             scene = escape(&record.scene),
             r = record.ref_id,
