@@ -230,15 +230,23 @@ pub(crate) fn refine_config(options_json: &str) -> anyhow::Result<RefineConfig> 
 /// flat object `register` / `refine` take.
 pub(crate) fn default_options(method: &str) -> anyhow::Result<serde_json::Value> {
     let network = || {
-        serde_json::json!({
-            "model": se3et::models::DEFAULT_MODEL,
-            "config": null,
-            "weights": null,
-            "random_init": false,
-            "seed": 0,
-            "profile": false,
-            "scale": "auto",
-        })
+        // In the order of NETWORK_KEYS (the array types hold the two to the same length).
+        let defaults: [serde_json::Value; NETWORK_KEYS.len()] = [
+            se3et::models::DEFAULT_MODEL.into(),
+            serde_json::Value::Null,
+            serde_json::Value::Null,
+            false.into(),
+            0.into(),
+            false.into(),
+            "auto".into(),
+        ];
+        serde_json::Value::Object(
+            NETWORK_KEYS
+                .iter()
+                .map(|k| k.to_string())
+                .zip(defaults)
+                .collect(),
+        )
     };
     let merged = |parts: &[serde_json::Value]| {
         let mut all = serde_json::Map::new();

@@ -97,6 +97,23 @@ fn refine_pulls_a_guess_a_few_degrees_off_to_the_truth_and_flags_one_that_is_far
     assert!(!ok && stderr.contains("absent.txt"), "{stderr}");
 }
 
+/// Without the network, `--init` (verified against the answer as `auto` verifies its
+/// hypotheses) says so and points to `se3et refine`.
+#[cfg(not(feature = "network"))]
+#[test]
+fn register_init_without_the_network_says_to_refine_instead() {
+    let (ref_, src) = (demo("ref.npy"), demo("src.npy"));
+    let (ok, _, stderr) = se3et(&[
+        "register",
+        ref_.to_str().unwrap(),
+        src.to_str().unwrap(),
+        "--init",
+        demo("ref_from_src.txt").to_str().unwrap(),
+    ]);
+    assert!(!ok && stderr.contains("se3et refine"), "{stderr}");
+}
+
+#[cfg(feature = "network")]
 #[test]
 fn register_init_is_one_more_hypothesis_that_a_wrong_guess_loses_and_a_right_guess_can_win() {
     let dir = tempfile::tempdir().unwrap();

@@ -81,7 +81,7 @@ fn register_prints_the_pose_writes_json_and_the_aligned_cloud_and_scores_against
 fn register_reports_incomplete_network_options_missing_files_and_bad_ground_truth() {
     let (ref_, src) = (demo("ref.npy"), demo("src.npy"));
     // A config without weights is ambiguous (the shipped weights belong to the shipped config).
-    let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/tiny.toml");
+    let config = workspace().join("configs/tiny.toml");
     let (ok, _, stderr) = register_demo_se3et(&["--config", config.to_str().unwrap()]);
     let expected = if cfg!(feature = "network") {
         "needs weights (--weights FILE, weights=PATH) or random initialisation for smoke tests; \
@@ -172,7 +172,7 @@ fn models_lists_the_shipped_models_and_a_bad_model_name_says_which_exist() {
         !ok && stderr.contains("\"nope\"") && stderr.contains("se3et-i2-synth"),
         "{stderr}"
     );
-    let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/tiny.toml");
+    let config = workspace().join("configs/tiny.toml");
     let (ok, _, stderr) = register_demo_se3et(&[
         "--model",
         "se3et-i2-synth",

@@ -2,6 +2,8 @@
 //! weights used by `se3et register`, SIGTERM handling, refusing a non-empty run directory, and
 //! fine-tuning the shipped model.
 
+#![cfg(feature = "network")]
+
 mod common;
 
 use std::path::Path;

@@ -484,7 +484,7 @@ mod tests {
     use burn::tensor::Device;
 
     use super::*;
-    use crate::backbone::NeighborIndices;
+    use super::super::geometry::NeighborIndices;
 
     #[test]
     fn max_pool_values_are_the_maxima_of_max_pool() {

@@ -25,11 +25,18 @@ pub enum MethodArg {
     Se3et,
 }
 
+/// The default method: `auto`, or in a build without the network the one method it has.
+const DEFAULT_METHOD: MethodArg = if cfg!(feature = "network") {
+    MethodArg::Auto
+} else {
+    MethodArg::Fpfh
+};
+
 /// Method flags shared by `register` and `eval`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct MethodArgs {
-    /// Registration method.
-    #[arg(long, value_enum, default_value_t = MethodArg::Auto)]
+    /// Registration method (`fpfh` by default in a build without the `network` feature).
+    #[arg(long, value_enum, default_value_t = DEFAULT_METHOD)]
     pub method: MethodArg,
     /// Voxel size of the FPFH pipeline: `auto` (chosen from the two clouds' point spacing,
     /// extent and point count) or metres; its radii and thresholds scale with it.
