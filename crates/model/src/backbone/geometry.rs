@@ -132,23 +132,31 @@ impl ConvGeometry {
         let kernel = kernel_points_f32(radius);
         let sigma = sigma as f32;
         let mut influence = vec![0.0f32; query_points.len() * NUM_KERNEL_POINTS * n];
+        // Per query, the offsets to its neighbours first, then one contiguous pass per kernel
+        // point over them, which vectorises; a sentinel's offset is far outside every kernel
+        // point's reach, so its influence is exactly 0.
+        let far = [f32::MAX.sqrt() / 4.0; 3];
         influence
             .par_chunks_mut(NUM_KERNEL_POINTS * n)
             .zip(neighbors.indices.par_chunks(n))
             .zip(query_points.par_iter())
-            .for_each(|((out, row), q)| {
-                for (j, &s) in row.iter().enumerate() {
-                    let Some(sp) = support_points.get(s) else {
-                        continue;
-                    };
-                    let d = [sp[0] - q[0], sp[1] - q[1], sp[2] - q[2]];
-                    for (k, kp) in kernel.iter().enumerate() {
-                        let (x, y, z) = (d[0] - kp[0], d[1] - kp[1], d[2] - kp[2]);
-                        let dist = (x * x + y * y + z * z).sqrt();
-                        out[k * n + j] = (1.0 - dist / sigma).max(0.0);
+            .for_each_init(
+                || vec![[0.0f32; 3]; n],
+                |offsets, ((out, row), q)| {
+                    for (d, &s) in offsets.iter_mut().zip(row) {
+                        *d = support_points
+                            .get(s)
+                            .map_or(far, |sp| [sp[0] - q[0], sp[1] - q[1], sp[2] - q[2]]);
                     }
-                }
-            });
+                    for (out, kp) in out.chunks_exact_mut(n).zip(&kernel) {
+                        for (h, d) in out.iter_mut().zip(offsets.iter()) {
+                            let (x, y, z) = (d[0] - kp[0], d[1] - kp[1], d[2] - kp[2]);
+                            let dist = (x * x + y * y + z * z).sqrt();
+                            *h = (1.0 - dist / sigma).max(0.0);
+                        }
+                    }
+                },
+            );
         Ok(Self {
             num_queries: query_points.len(),
             num_neighbors: n,
@@ -198,5 +206,68 @@ impl ConvGeometry {
     /// The device the tensors live on.
     pub fn device(&self) -> &Device {
         &self.device
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn influences_are_the_kernel_formula_per_neighbour_and_zero_for_the_sentinel() {
+        let mut state = 7u64;
+        let mut next = || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (state >> 40) as f32 / (1u64 << 24) as f32
+        };
+        let support: Vec<[f32; 3]> = (0..50)
+            .map(|_| [next() * 0.2, next() * 0.2, next() * 0.2])
+            .collect();
+        let queries = support[..20].to_vec();
+        let n = 9;
+        let neighbors = NeighborIndices {
+            num_rows: queries.len(),
+            num_cols: n,
+            // Every fifth entry is the sentinel (50).
+            indices: (0..queries.len() * n)
+                .map(|i| if i % 5 == 0 { 50 } else { (i * 7) % 50 })
+                .collect(),
+            sentinel: 50,
+        };
+        let (radius, sigma) = (0.1, 0.06);
+        let geometry = ConvGeometry::new(
+            &queries,
+            &support,
+            &neighbors,
+            radius,
+            sigma,
+            &Device::flex(),
+        )
+        .unwrap();
+        let kernel = kernel_points_f32(radius);
+        for (p, q) in queries.iter().enumerate() {
+            for j in 0..n {
+                let s = neighbors.indices[p * n + j];
+                for (k, kp) in kernel.iter().enumerate() {
+                    let expected = support.get(s).map_or(0.0, |sp| {
+                        let (x, y, z) = (
+                            sp[0] - q[0] - kp[0],
+                            sp[1] - q[1] - kp[1],
+                            sp[2] - q[2] - kp[2],
+                        );
+                        (1.0 - (x * x + y * y + z * z).sqrt() / sigma as f32).max(0.0)
+                    });
+                    let got = geometry.influence[(p * NUM_KERNEL_POINTS + k) * n + j];
+                    assert_eq!(
+                        got.to_bits(),
+                        expected.to_bits(),
+                        "query {p}, neighbour {j}, kernel point {k}"
+                    );
+                }
+            }
+        }
+        assert!(geometry.influence.iter().any(|&h| h > 0.0));
     }
 }

@@ -483,8 +483,8 @@ pub fn add_leaky(x: &mut [f32], y: &[f32], slope: f32) {
 mod tests {
     use burn::tensor::Device;
 
-    use super::*;
     use super::super::geometry::NeighborIndices;
+    use super::*;
 
     #[test]
     fn max_pool_values_are_the_maxima_of_max_pool() {
