@@ -636,16 +636,20 @@ impl Se3et {
         );
         let [num_pairs, k, fine_dim] = ref_side.feats.dims();
         let device = ref_side.feats.device();
-        let scores = ref_side
-            .feats
-            .matmul(src_side.feats.swap_dims(1, 2))
-            .div_scalar((fine_dim as f64).sqrt());
+        let scores = span("patch scores", || {
+            crate::profile::matmul(
+                ref_side.feats.clone(),
+                src_side.feats.clone().swap_dims(1, 2),
+            )
+            .div_scalar((fine_dim as f64).sqrt())
+        });
         let mask = |valid: &[bool]| -> Tensor<2, Bool> {
             Tensor::from_data(TensorData::new(valid.to_vec(), [num_pairs, k]), &device)
         };
-        let log_assignment =
+        let log_assignment = span("sinkhorn", || {
             self.optimal_transport
-                .forward(scores, mask(&ref_side.valid), mask(&src_side.valid));
+                .forward(scores, mask(&ref_side.valid), mask(&src_side.valid))
+        });
         PatchAssignment {
             patches: PatchPairs {
                 num_points: k,
