@@ -168,7 +168,8 @@ impl LearnableLogOptimalTransport {
 }
 
 /// The fused-kernel path of the Sinkhorn loop (see [`crate::host`]): the iterations of
-/// [`LearnableLogOptimalTransport::forward`] per batch entry ([`sinkhorn_entry`]); `z` becomes
+/// [`LearnableLogOptimalTransport::forward`] per batch entry, in the scaling form
+/// ([`sinkhorn_scaling_entry`]; inference keeps no potentials for a backward); `z` becomes
 /// `z + u + v - norm`.
 ///
 /// # Shapes
@@ -185,10 +186,104 @@ fn sinkhorn_fused(
     z.par_chunks_mut(rows * cols)
         .enumerate()
         .for_each(|(b, z)| {
-            let mut potentials = vec![0.0f32; potentials_len(rows, cols, num_iterations)];
             let marginals = (&log_mu[b * rows..][..rows], &log_nu[b * cols..][..cols]);
-            sinkhorn_entry(z, marginals, norm[b], cols, num_iterations, &mut potentials);
+            sinkhorn_scaling_entry(z, marginals, norm[b], cols, num_iterations);
         });
+}
+
+/// The iterates of [`sinkhorn_entry`] computed in the scaling form (Cuturi 2013), in `f64`:
+/// with the row maxima `m_i` and `K = exp(z - m)` (at most 1, computed once),
+/// `u_i = log_mu_i - m_i - ln Σ_j K_ij e^{v_j}` and `v_j = log_nu_j - ln Σ_i K_ij e^{u_i + m_i}`
+/// are the log-domain updates exactly, with two matrix-vector products per iteration instead
+/// of an `exp` per entry. A masked column (all its entries `-INF`) sums to 0; its potential is
+/// kept finite as in the log domain, to within `ln R` (it reaches only its own `-INF` entries).
+/// Any other row or column whose sum underflows to 0 takes the log-domain update.
+fn sinkhorn_scaling_entry(
+    z: &mut [f32],
+    (log_mu, log_nu): (&[f32], &[f32]),
+    norm: f32,
+    cols: usize,
+    num_iterations: usize,
+) {
+    let rows = z.len() / cols;
+    let maxima: Vec<f64> = z
+        .chunks_exact(cols)
+        .map(|row| f64::from(row.iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x))))
+        .collect();
+    let mut kernel = vec![0.0f64; rows * cols];
+    for ((k_row, z_row), &m) in kernel
+        .chunks_exact_mut(cols)
+        .zip(z.chunks_exact(cols))
+        .zip(&maxima)
+    {
+        for (k, &x) in k_row.iter_mut().zip(z_row) {
+            *k = (f64::from(x) - m).exp();
+        }
+    }
+    // Columns masked in every row (their entries all -INF).
+    let masked_cols: Vec<bool> = (0..cols)
+        .map(|j| (0..rows).all(|i| z[i * cols + j] <= -INF / 2.0))
+        .collect();
+    let mut kernel_t = vec![0.0f64; rows * cols];
+    for (i, row) in kernel.chunks_exact(cols).enumerate() {
+        for (j, &k) in row.iter().enumerate() {
+            kernel_t[j * rows + i] = k;
+        }
+    }
+    let (mut u, mut v) = (vec![0.0f64; rows], vec![0.0f64; cols]);
+    let (mut scaled_u, mut exp_v) = (vec![0.0f64; rows], vec![1.0f64; cols]);
+    let (mut row_sums, mut col_sums) = (vec![0.0f64; rows], vec![0.0f64; cols]);
+    for _ in 0..num_iterations {
+        // Sums along the contiguous axis of K^T (rows) and K (columns), so the loops vectorise.
+        row_sums.fill(0.0);
+        for (k_col, &e) in kernel_t.chunks_exact(rows).zip(&exp_v) {
+            row_sums
+                .iter_mut()
+                .zip(k_col)
+                .for_each(|(s, &k)| *s += k * e);
+        }
+        for i in 0..rows {
+            u[i] = f64::from(log_mu[i])
+                - if row_sums[i] > 0.0 {
+                    maxima[i] + row_sums[i].ln()
+                } else {
+                    log_sum_exp((0..cols).map(|j| f64::from(z[i * cols + j]) + v[j]))
+                };
+            scaled_u[i] = (u[i] + maxima[i]).exp();
+        }
+        col_sums.fill(0.0);
+        for (k_row, &a) in kernel.chunks_exact(cols).zip(&scaled_u) {
+            col_sums
+                .iter_mut()
+                .zip(k_row)
+                .for_each(|(s, &k)| *s += k * a);
+        }
+        let max_u = u.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        for j in 0..cols {
+            v[j] = f64::from(log_nu[j])
+                - if col_sums[j] > 0.0 {
+                    col_sums[j].ln()
+                } else if masked_cols[j] {
+                    // -INF + LSE(u), to within ln(rows): this potential reaches only entries of
+                    // its own column, which stay -INF in f32 either way.
+                    -f64::from(INF) + max_u
+                } else {
+                    log_sum_exp((0..rows).map(|i| f64::from(z[i * cols + j]) + u[i]))
+                };
+            exp_v[j] = v[j].exp();
+        }
+    }
+    for (row, &ui) in z.chunks_exact_mut(cols).zip(&u) {
+        for (x, &vj) in row.iter_mut().zip(&v) {
+            *x = (f64::from(*x) + ui + vj - f64::from(norm)) as f32;
+        }
+    }
+}
+
+/// `ln Σ e^x`, shifted by the maximum.
+fn log_sum_exp(values: impl Iterator<Item = f64> + Clone) -> f64 {
+    let max = values.clone().fold(f64::NEG_INFINITY, f64::max);
+    max + values.map(|x| (x - max).exp()).sum::<f64>().ln()
 }
 
 /// Floats of one batch entry's potentials in [`sinkhorn_entry`]: `v_0 .. v_T`, then
@@ -635,6 +730,61 @@ mod tests {
         let grad_scores = tensor_values(&scores_tensor.grad(&grads).expect("score gradient"));
         let grad_alpha = tensor_values(&ot.alpha.val().grad(&grads).expect("alpha gradient"))[0];
         (tensor_values(&out), grad_scores, grad_alpha)
+    }
+
+    /// The inference kernel's scaling form against the log-domain iterations of the training
+    /// kernel, on scores with masked rows and columns.
+    #[test]
+    fn scaling_sinkhorn_matches_the_log_domain_iterations() {
+        let (rows, cols) = (9usize, 7usize);
+        let mut state = 3u64;
+        let mut next = || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (state >> 40) as f32 / (1u64 << 24) as f32
+        };
+        // Row 2 and column 4 masked (as `forward` masks them, marginals included); the last row
+        // and column are the dustbins.
+        let masked = |i: usize, j: usize| i == 2 || j == 4;
+        let z: Vec<f32> = (0..rows * cols)
+            .map(|k| {
+                if masked(k / cols, k % cols) {
+                    -INF
+                } else {
+                    6.0 * next() - 3.0
+                }
+            })
+            .collect();
+        let log_mu: Vec<f32> = (0..rows)
+            .map(|i| if i == 2 { -INF } else { -2.5 })
+            .collect();
+        let log_nu: Vec<f32> = (0..cols)
+            .map(|j| if j == 4 { -INF } else { -2.2 })
+            .collect();
+        let (norm, iterations) = (-2.6f32, 100);
+        let mut log_domain = z.clone();
+        let mut potentials = vec![0.0f32; potentials_len(rows, cols, iterations)];
+        sinkhorn_entry(
+            &mut log_domain,
+            (&log_mu, &log_nu),
+            norm,
+            cols,
+            iterations,
+            &mut potentials,
+        );
+        let mut scaling = z;
+        sinkhorn_scaling_entry(&mut scaling, (&log_mu, &log_nu), norm, cols, iterations);
+        for (k, (&a, &b)) in scaling.iter().zip(&log_domain).enumerate() {
+            if masked(k / cols, k % cols) {
+                assert!(a < -1e11 && b < -1e11, "masked entry {k}: {a} vs {b}");
+            } else {
+                assert!(
+                    (a - b).abs() < 1e-4,
+                    "entry {k}: scaling {a}, log domain {b}"
+                );
+            }
+        }
     }
 
     /// The fused training node (forward kernel, unrolled backward) against its composed twin's
