@@ -215,15 +215,10 @@ mod tests {
 
     #[test]
     fn influences_are_the_kernel_formula_per_neighbour_and_zero_for_the_sentinel() {
-        let mut state = 7u64;
-        let mut next = || {
-            state = state
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (state >> 40) as f32 / (1u64 << 24) as f32
-        };
-        let support: Vec<[f32; 3]> = (0..50)
-            .map(|_| [next() * 0.2, next() * 0.2, next() * 0.2])
+        let values = crate::test_util::uniform_values(150, 7);
+        let support: Vec<[f32; 3]> = values
+            .chunks_exact(3)
+            .map(|c| [c[0], c[1], c[2]].map(|v| ((v + 1.0) * 0.1) as f32))
             .collect();
         let queries = support[..20].to_vec();
         let n = 9;

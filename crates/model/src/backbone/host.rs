@@ -491,22 +491,18 @@ mod tests {
         // 40 support rows, 25 queries of 7 neighbours, some the sentinel (40); values of both
         // signs, so the sentinel's zero wins some channels and loses others.
         let (support, queries, n, width) = (40usize, 25usize, 7usize, 12usize);
-        let mut state = 12345u64;
-        let mut next = || {
-            state = state
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (state >> 33) as usize
-        };
+        let draws = crate::test_util::uniform_values(queries * n + support * width, 12345);
+        let (picks, values) = draws.split_at(queries * n);
         let neighbors = NeighborIndices {
             num_rows: queries,
             num_cols: n,
-            indices: (0..queries * n).map(|_| next() % (support + 1)).collect(),
+            indices: picks
+                .iter()
+                .map(|&v| (((v + 1.0) / 2.0 * (support + 1) as f64) as usize).min(support))
+                .collect(),
             sentinel: support,
         };
-        let x: Vec<f32> = (0..support * width)
-            .map(|_| (next() % 2001) as f32 / 1000.0 - 1.2)
-            .collect();
+        let x: Vec<f32> = values.iter().map(|&v| v as f32 - 0.2).collect();
         let points: Vec<[f32; 3]> = (0..support).map(|i| [i as f32 * 0.01, 0.0, 0.0]).collect();
         let geometry = ConvGeometry::new(
             &points[..queries],

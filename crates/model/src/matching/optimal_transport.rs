@@ -737,13 +737,7 @@ mod tests {
     #[test]
     fn scaling_sinkhorn_matches_the_log_domain_iterations() {
         let (rows, cols) = (9usize, 7usize);
-        let mut state = 3u64;
-        let mut next = || {
-            state = state
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (state >> 40) as f32 / (1u64 << 24) as f32
-        };
+        let values = crate::test_util::uniform_values(rows * cols, 3);
         // Row 2 and column 4 masked (as `forward` masks them, marginals included); the last row
         // and column are the dustbins.
         let masked = |i: usize, j: usize| i == 2 || j == 4;
@@ -752,7 +746,7 @@ mod tests {
                 if masked(k / cols, k % cols) {
                     -INF
                 } else {
-                    6.0 * next() - 3.0
+                    3.0 * values[k] as f32
                 }
             })
             .collect();
