@@ -69,9 +69,19 @@ pub(crate) fn points_to_array<'py>(
     py: Python<'py>,
     points: &[[f32; 3]],
 ) -> Bound<'py, PyArray2<f32>> {
-    let flat: Vec<f32> = points.iter().flatten().copied().collect();
-    let array =
-        Array2::from_shape_vec((points.len(), 3), flat).unwrap_or_else(|_| Array2::zeros((0, 3)));
+    rows_to_array(py, points.iter().flatten().copied().collect(), 3)
+}
+
+/// Row-major `values` as a `(len / width, width)` array (an empty one if they do not fill
+/// whole rows).
+pub(crate) fn rows_to_array<'py, T: numpy::Element + Default>(
+    py: Python<'py>,
+    values: Vec<T>,
+    width: usize,
+) -> Bound<'py, PyArray2<T>> {
+    let rows = values.len() / width.max(1);
+    let array = Array2::from_shape_vec((rows, width), values)
+        .unwrap_or_else(|_| Array2::default((0, width)));
     PyArray2::from_owned_array(py, array)
 }
 

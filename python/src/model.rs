@@ -3,13 +3,11 @@
 use std::path::PathBuf;
 use std::sync::Mutex;
 
-use numpy::PyArray2;
-use numpy::ndarray::Array2;
 use pyo3::prelude::*;
 use se3et::InputScale;
 use se3et::network::{LoadedNetwork, NetworkOptions};
 
-use crate::arrays::{cloud_from, points_to_array, transform_from};
+use crate::arrays::{cloud_from, points_to_array, rows_to_array, transform_from};
 use crate::errors::{ConfigError, InvalidInputError, Se3etError, to_py_err};
 use crate::evaluate::{PairSpec, evaluate_one};
 use crate::options::{MethodOptions, check_weights};
@@ -124,17 +122,17 @@ impl Model {
             self.with_model(|m| se3et::network::cloud_features(&m.model, &m.device, &cloud))
                 .map_err(|e| anyhow::anyhow!("{e}"))?
         })?;
-        let matrix = |values: Vec<f32>, width: usize| {
-            let rows = values.len() / width.max(1);
-            let array = Array2::from_shape_vec((rows, width), values)
-                .unwrap_or_else(|_| Array2::zeros((0, width)));
-            PyArray2::from_owned_array(py, array)
-        };
         let dict = pyo3::types::PyDict::new(py);
         dict.set_item("points_f", points_to_array(py, &features.points_f))?;
-        dict.set_item("feats_f", matrix(features.feats_f, features.dim_f))?;
+        dict.set_item(
+            "feats_f",
+            rows_to_array(py, features.feats_f, features.dim_f),
+        )?;
         dict.set_item("points_c", points_to_array(py, &features.points_c))?;
-        dict.set_item("feats_c", matrix(features.feats_c, features.dim_c))?;
+        dict.set_item(
+            "feats_c",
+            rows_to_array(py, features.feats_c, features.dim_c),
+        )?;
         Ok(dict)
     }
 

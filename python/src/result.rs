@@ -6,14 +6,13 @@ use std::sync::Arc;
 
 use nalgebra::Isometry3;
 use numpy::PyArray2;
-use numpy::ndarray::Array2;
 use pyo3::prelude::*;
 use se3et::auto::{AutoConfig, register_auto};
 use se3et::network::LoadedNetwork;
 use se3et::render::{Drawing, RenderConfig, caption, render_registration};
 use se3et::{Method, PointCloud, RegisterOptions};
 
-use crate::arrays::{matrix_to_array, points_to_array, transform_from};
+use crate::arrays::{matrix_to_array, points_to_array, rows_to_array, transform_from};
 use crate::errors::Se3etError;
 use crate::options::MethodOptions;
 use crate::runtime::compute;
@@ -124,9 +123,7 @@ impl RegistrationResult {
             .flatten()
             .map(|&i| i64::try_from(i).unwrap_or(i64::MAX))
             .collect();
-        let array = Array2::from_shape_vec((pairs.len(), 2), flat)
-            .unwrap_or_else(|_| Array2::zeros((0, 2)));
-        Ok(Some(PyArray2::from_owned_array(py, array)))
+        Ok(Some(rows_to_array(py, flat, 2)))
     }
 
     /// Share of the correspondences within the inlier threshold under the estimate.

@@ -208,6 +208,12 @@ fn draw_panel<DB: DrawingBackend>(
     ))
 }
 
+/// What a picture of an `auto` answer shows: "shows the `source` hypothesis, score ...".
+#[must_use]
+pub fn shows_hypothesis(source: &str, score: f64) -> String {
+    format!("shows the {source} hypothesis, score {score:.3}")
+}
+
 /// The caption lines of a registration's picture: the method (for `auto`, which hypothesis the
 /// picture shows and its score), fitness, inlier ratio and reliability, and with `ground_truth`
 /// the rotation and translation errors against it.
@@ -218,10 +224,7 @@ pub fn caption(result: &RegistrationResult, ground_truth: Option<&Isometry3<f64>
         .iter()
         .find(|h| h.chosen)
         .map_or(String::new(), |h| {
-            format!(
-                " (shows the {} hypothesis, score {:.3})",
-                h.source, h.score.score
-            )
+            format!(" ({})", shows_hypothesis(&h.source, h.score.score))
         });
     let mut lines = vec![format!(
         "{}{shown}: fitness {:.2}, inliers {:.0} % of {} matches, {}",

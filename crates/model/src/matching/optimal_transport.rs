@@ -224,12 +224,7 @@ fn sinkhorn_scaling_entry(
     let masked_cols: Vec<bool> = (0..cols)
         .map(|j| (0..rows).all(|i| z[i * cols + j] <= -INF / 2.0))
         .collect();
-    let mut kernel_t = vec![0.0f64; rows * cols];
-    for (i, row) in kernel.chunks_exact(cols).enumerate() {
-        for (j, &k) in row.iter().enumerate() {
-            kernel_t[j * rows + i] = k;
-        }
-    }
+    let kernel_t = transposed(&kernel, rows, cols);
     let (mut u, mut v) = (vec![0.0f64; rows], vec![0.0f64; cols]);
     let (mut scaled_u, mut exp_v) = (vec![0.0f64; rows], vec![1.0f64; cols]);
     let (mut row_sums, mut col_sums) = (vec![0.0f64; rows], vec![0.0f64; cols]);
@@ -293,8 +288,8 @@ fn potentials_len(rows: usize, cols: usize, num_iterations: usize) -> usize {
 }
 
 /// `z` transposed: `(rows, cols)` row-major in, `(cols, rows)` row-major out.
-fn transposed(z: &[f32], rows: usize, cols: usize) -> Vec<f32> {
-    let mut z_t = vec![0.0f32; rows * cols];
+fn transposed<T: Copy + Default>(z: &[T], rows: usize, cols: usize) -> Vec<T> {
+    let mut z_t = vec![T::default(); rows * cols];
     for (i, row) in z.chunks_exact(cols).enumerate() {
         for (j, &x) in row.iter().enumerate() {
             z_t[j * rows + i] = x;

@@ -9,7 +9,9 @@ use std::path::Path;
 use anyhow::Context;
 use nalgebra::{Isometry3, Matrix3, Matrix4, Rotation3, UnitQuaternion};
 use se3et::PointCloud;
-use se3et::render::{Drawing, RenderConfig, render_registration, success_overlap_svg};
+use se3et::render::{
+    Drawing, RenderConfig, render_registration, shows_hypothesis, success_overlap_svg,
+};
 
 use super::register::transform_cloud;
 use super::trial::TrialRecord;
@@ -195,7 +197,7 @@ pub fn write(
             .hypotheses
             .iter()
             .find(|h| h.chosen)
-            .map(|w| format!("shows the {} hypothesis, score {:.3}", w.source, w.score));
+            .map(|w| shows_hypothesis(&w.source, w.score));
         let lines: Vec<String> = std::iter::once(format!(
             "{} {}–{}, overlap {overlap}: {label} {}",
             record.scene,
