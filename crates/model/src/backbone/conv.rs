@@ -71,7 +71,8 @@ impl KpConvInterSo3Config {
 
 /// `KPConvInterSO3`: influence-weighted neighbour gather, then one GEMM per chunk of queries
 /// against the expanded weight `W_g[k, a, r] = W[w(r, k, a)]`, gathered once per forward; on the
-/// fused CPU path ([`crate::host`]) against the parameter itself, after the weight-row sums.
+/// fused CPU path ([`crate::host`]) against the parameter itself, after the weight-row sums (in
+/// the irrep basis of the anchors for inference).
 #[derive(Module, Debug)]
 pub struct KpConvInterSo3 {
     /// The weight: `(6, 6, Cin, Cout)` (`Reference`) or `(27, 1, Cin, Cout)` (`Equivariant`).
@@ -191,9 +192,11 @@ impl KpConvInterSo3 {
     /// channels, the gathered features times the expanded weight ([`super::host::convolve_expanded`]);
     /// otherwise the weight-row sums `G` of the gathered features ([`super::host::orbit_sums`]), then
     /// the GEMM `(P · 6, rows · Cin) × (rows · Cin, Cout)` against the parameter itself; the depth is
-    /// 27 · Cin (36 · Cin for `Reference`) instead of 90 · Cin. On the training path
-    /// ([`crate::host::trainable`]) the same kernels run as one autodiff node with a
-    /// hand-written backward ([`super::backward::conv`]).
+    /// 27 · Cin (36 · Cin for `Reference`) instead of 90 · Cin. Inference runs that map in the
+    /// irrep basis of the anchors ([`super::irreps`]: 60 instead of 162 GEMM rows per query and
+    /// input channel, 98 instead of 216 for `Reference`), with the weight-row sums as its twin.
+    /// On the training path ([`crate::host::trainable`]) the weight-row sums run as one autodiff
+    /// node with a hand-written backward ([`super::backward::conv`]).
     ///
     /// # Shapes
     /// As [`Self::forward`].
@@ -216,7 +219,19 @@ impl KpConvInterSo3 {
             crate::host::HostView::new(&x),
             crate::host::HostView::new(&weight),
         );
-        let out = convolve(x.values(), cin, weight.values(), &contraction, geometry);
+        let out = match contraction {
+            // Inference: the same map in the irrep basis, with 2.2-2.7x fewer GEMM rows.
+            Contraction::Sums(_) => {
+                let basis = match self.parametrization {
+                    WeightParametrization::Equivariant => super::irreps::equivariant_basis(),
+                    WeightParametrization::Reference => super::irreps::reference_basis(),
+                };
+                super::irreps::convolve(x.values(), cin, weight.values(), geometry, basis)
+            }
+            Contraction::Expanded => {
+                convolve(x.values(), cin, weight.values(), &contraction, geometry)
+            }
+        };
         let shape = [geometry.num_queries, NUM_ANCHORS, self.out_dim()];
         crate::host::from_host(out, shape, &device)
     }

@@ -20,6 +20,7 @@ pub mod blocks;
 pub mod conv;
 pub mod geometry;
 pub mod host;
+pub mod irreps;
 pub mod tables;
 
 use burn::prelude::*;

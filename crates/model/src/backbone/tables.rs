@@ -28,6 +28,7 @@
 //! share a row, `G[r, w] = Σ_{w(r,k,a) = w} F[k, a]`, and contracts `G` with the parameter itself:
 //! depth `27 · Cin` (`36 · Cin` for the reference layout), 3.3× fewer multiply-adds. As composed
 //! burn ops those sums are inner-dimension selects that cost more than the GEMM they save.
+//! Inference goes one step further in the irrep basis of the anchors (`super::irreps`).
 
 use std::sync::OnceLock;
 
