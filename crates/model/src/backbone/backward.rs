@@ -10,7 +10,9 @@ use faer::{MatMut, MatRef};
 use rayon::prelude::*;
 
 use super::geometry::ConvGeometry;
-use super::host::{self, CHUNK_FLOATS, Contraction, GROUP_NORM_EPS, convolve};
+use super::host::{
+    self, CHUNK_FLOATS, Chunk, GROUP_NORM_EPS, TransposedNeighbors, convolve, scatter,
+};
 use super::tables::{NUM_ANCHORS, NUM_KERNEL_POINTS};
 use crate::backward::{FusedOp, apply};
 use crate::host::{HostView, from_host, matmul_views, zeroed};
@@ -18,29 +20,16 @@ use crate::host::{HostView, from_host, matmul_views, zeroed};
 /// Rows per partial sum of the GroupNorm backward's reductions (fixed, so the result does not
 /// depend on the thread count).
 const ROWS_PER_PARTIAL: usize = 4096;
-/// Support points per rayon task of the convolution's scatter-add.
-const SUPPORT_PER_TASK: usize = 64;
 
-/// The convolution `out = Feat(x) · weight` ([`convolve`]), `Feat` the gathered features or
-/// their weight-row sums (`contraction`). Backward, per chunk of queries: `dW += Featᵀ · dy`
-/// (the features recomputed, not stored), `dFeat = dy · Wᵀ`, then `dF` from `dFeat` (the
-/// transpose of the row sums) scattered onto the support rows in parallel over support points,
-/// each adding its `(query, neighbour)` entries in a fixed order.
+/// The convolution for a few input channels, `out = F(x) · W_g` ([`convolve`], `F` the gathered
+/// features). Backward, per chunk of queries: `dW_g += Fᵀ · dy` (the features recomputed, not
+/// stored), `dF = dy · W_gᵀ`, scattered onto the support rows in parallel over support points,
+/// each adding its `(query, neighbour)` entries in a fixed order. More channels take the irrep
+/// basis (`super::irreps::conv`).
 #[derive(Debug)]
 struct ConvOp {
     cin: usize,
-    contraction: Contraction,
     geometry: ConvGeometry,
-}
-
-impl ConvOp {
-    /// The rows per query and the depth of the features `Feat` the weight multiplies.
-    fn feature_layout(&self) -> (usize, usize) {
-        match &self.contraction {
-            Contraction::Expanded => (1, NUM_KERNEL_POINTS * NUM_ANCHORS * self.cin),
-            Contraction::Sums(rows) => (NUM_ANCHORS, rows.num_rows * self.cin),
-        }
-    }
 }
 
 impl FusedOp<2> for ConvOp {
@@ -53,14 +42,9 @@ impl FusedOp<2> for ConvOp {
             HostView::new(&x).values(),
             self.cin,
             HostView::new(&weight).values(),
-            &self.contraction,
             &self.geometry,
         );
-        let width = match self.contraction {
-            Contraction::Expanded => weight.dims()[1],
-            Contraction::Sums(_) => NUM_ANCHORS * weight.dims()[1],
-        };
-        let out = from_host(out, [self.geometry.num_queries, width], &device);
+        let out = from_host(out, [self.geometry.num_queries, weight.dims()[1]], &device);
         (out, (x, weight))
     }
 
@@ -72,9 +56,8 @@ impl FusedOp<2> for ConvOp {
     ) -> [Option<Tensor<2>>; 2] {
         let device = grad.device();
         let (x_dims, w_dims) = (x.dims(), weight.dims());
-        let (rows_per_query, depth) = self.feature_layout();
-        let per_chunk =
-            (CHUNK_FLOATS / (rows_per_query * depth)).clamp(1, self.geometry.num_queries.max(1));
+        let depth = NUM_KERNEL_POINTS * NUM_ANCHORS * self.cin;
+        let per_chunk = (CHUNK_FLOATS / depth).clamp(1, self.geometry.num_queries.max(1));
         let (dx, dw) = convolve_backward(
             HostView::new(&grad).values(),
             HostView::new(&x).values(),
@@ -87,35 +70,6 @@ impl FusedOp<2> for ConvOp {
             dx.map(|dx| from_host(dx, x_dims, &device)),
             dw.map(|dw| from_host(dw, w_dims, &device)),
         ]
-    }
-}
-
-/// For each support point, the flat neighbour entries `p · n + j` that name it, ascending.
-struct TransposedNeighbors {
-    /// Support point `s` owns `entries[offsets[s]..offsets[s + 1]]`.
-    offsets: Vec<usize>,
-    entries: Vec<usize>,
-}
-
-impl TransposedNeighbors {
-    fn new(geometry: &ConvGeometry) -> Self {
-        let s = geometry.num_support;
-        let mut offsets = vec![0usize; s + 1];
-        for &i in geometry.neighbors.iter().filter(|&&i| i < s) {
-            offsets[i + 1] += 1;
-        }
-        for i in 0..s {
-            offsets[i + 1] += offsets[i];
-        }
-        let mut next = offsets[..s].to_vec();
-        let mut entries = vec![0; offsets[s]];
-        for (e, &i) in geometry.neighbors.iter().enumerate() {
-            if i < s {
-                entries[next[i]] = e;
-                next[i] += 1;
-            }
-        }
-        Self { offsets, entries }
     }
 }
 
@@ -133,49 +87,26 @@ fn convolve_backward(
     [want_x, want_w]: [bool; 2],
     per_chunk: usize,
 ) -> (Option<Vec<f32>>, Option<Vec<f32>>) {
-    let ConvOp {
-        cin,
-        contraction,
-        geometry,
-    } = op;
+    let ConvOp { cin, geometry } = op;
     let cin = *cin;
     let queries = geometry.num_queries;
-    let gathered_width = NUM_KERNEL_POINTS * NUM_ANCHORS * cin;
-    let (rows_per_query, depth) = op.feature_layout();
+    let depth = NUM_KERNEL_POINTS * NUM_ANCHORS * cin;
     let cols = weight.len() / depth;
-    let per_query = rows_per_query * depth;
-    let members = match contraction {
-        Contraction::Expanded => Vec::new(),
-        Contraction::Sums(rows) => host::orbit_members(rows),
-    };
     let mut dw = want_w.then(|| vec![0.0f32; weight.len()]);
     let mut dx = want_x.then(|| zeroed(x.len()));
     let transposed = want_x.then(|| TransposedNeighbors::new(geometry));
     let mut cursors = transposed
         .as_ref()
         .map(|t| t.offsets[..geometry.num_support].to_vec());
-    let mut features = zeroed(per_chunk * per_query);
-    let mut d_gathered = match contraction {
-        Contraction::Sums(_) if want_x => zeroed(per_chunk * gathered_width),
-        _ => Vec::new(),
-    };
+    let mut features = zeroed(per_chunk * depth);
     let weight = MatRef::from_row_major_slice(weight, depth, cols);
     for start in (0..queries).step_by(per_chunk) {
         let count = per_chunk.min(queries - start);
-        let m = count * rows_per_query;
-        let g = MatRef::from_row_major_slice(
-            &grad[start * rows_per_query * cols..][..m * cols],
-            m,
-            cols,
-        );
-        let features = &mut features[..count * per_query];
+        let m = count;
+        let g = MatRef::from_row_major_slice(&grad[start * cols..][..m * cols], m, cols);
+        let features = &mut features[..count * depth];
         if let Some(dw) = &mut dw {
-            match contraction {
-                Contraction::Expanded => gather(features, x, cin, geometry, start),
-                Contraction::Sums(rows) => {
-                    host::orbit_sums(features, x, cin, geometry, rows, start..start + count);
-                }
-            }
+            gather(features, x, cin, geometry, start);
             matmul_views(
                 MatMut::from_row_major_slice_mut(dw, depth, cols),
                 MatRef::from_row_major_slice(features, m, depth).transpose(),
@@ -192,18 +123,10 @@ fn convolve_backward(
                 false,
                 true,
             );
-            let d_gathered: &[f32] = match contraction {
-                Contraction::Expanded => features,
-                Contraction::Sums(_) => {
-                    let d_gathered = &mut d_gathered[..count * gathered_width];
-                    unfold_sums(d_gathered, features, cin, &members);
-                    d_gathered
-                }
-            };
             let chunk = Chunk {
                 start,
                 end: start + count,
-                d_gathered,
+                d_gathered: features,
             };
             scatter(dx, &chunk, cin, geometry, transposed, cursors);
         }
@@ -228,90 +151,16 @@ fn gather(out: &mut [f32], x: &[f32], cin: usize, geometry: &ConvGeometry, start
         );
 }
 
-/// The transpose of the weight-row sums: `dF[p, k, a] = Σ_r dG[p, r, w(r, k, a)]`, per query
-/// in parallel.
+/// The fused convolution for a few input channels as a training op (callers check
+/// [`crate::host::trainable`]).
 ///
 /// # Shapes
-/// `d_gathered`: `(count, 15 · 6 · Cin)`; `d_sums`: `(count, 6 · rows · Cin)`.
-fn unfold_sums(d_gathered: &mut [f32], d_sums: &[f32], cin: usize, members: &[Vec<usize>]) {
-    d_gathered
-        .par_chunks_mut(NUM_KERNEL_POINTS * NUM_ANCHORS * cin)
-        .zip(d_sums.par_chunks(members.len() * cin))
-        .for_each(|(df, dg)| {
-            df.fill(0.0);
-            for (sum, pairs) in dg.chunks_exact(cin).zip(members) {
-                for &ka in pairs {
-                    df[ka * cin..(ka + 1) * cin]
-                        .iter_mut()
-                        .zip(sum)
-                        .for_each(|(o, &v)| *o += v);
-                }
-            }
-        });
-}
-
-/// The gathered-feature gradients `dF` (`(end − start, 15, 6 · Cin)`) of a chunk of queries.
-struct Chunk<'a> {
-    start: usize,
-    end: usize,
-    d_gathered: &'a [f32],
-}
-
-/// `dx[s] += Σ_{(p, j): nb[p, j] = s} Σ_k h[p, k, j] dF[p, k]` over the chunk's queries, in
-/// parallel over support points; `cursors[s]` is where support point `s` resumes in its
-/// ascending entries, so every row adds its terms in query order whatever the chunking.
-fn scatter(
-    dx: &mut [f32],
-    chunk: &Chunk<'_>,
-    cin: usize,
-    geometry: &ConvGeometry,
-    transposed: &TransposedNeighbors,
-    cursors: &mut [usize],
-) {
-    let width = NUM_ANCHORS * cin;
-    let n = geometry.num_neighbors;
-    dx.par_chunks_mut(width)
-        .zip(cursors.par_iter_mut())
-        .enumerate()
-        .with_min_len(SUPPORT_PER_TASK)
-        .for_each(|(s, (row, cursor))| {
-            let end = transposed.offsets[s + 1];
-            while *cursor < end {
-                let e = transposed.entries[*cursor];
-                let (p, j) = (e / n, e % n);
-                if p >= chunk.end {
-                    break;
-                }
-                let h = &geometry.influence[p * NUM_KERNEL_POINTS * n..][..NUM_KERNEL_POINTS * n];
-                let df = &chunk.d_gathered[(p - chunk.start) * NUM_KERNEL_POINTS * width..]
-                    [..NUM_KERNEL_POINTS * width];
-                for (k, dfk) in df.chunks_exact(width).enumerate() {
-                    let w = h[k * n + j];
-                    if w != 0.0 {
-                        row.iter_mut().zip(dfk).for_each(|(o, &v)| *o += w * v);
-                    }
-                }
-                *cursor += 1;
-            }
-        });
-}
-
-/// The fused convolution as a training op (callers check [`crate::host::trainable`]).
-///
-/// # Shapes
-/// - `x`: `(S, 6, Cin)`; `weight`: `W_g` or the parameter as `(rows · Cin, Cout)`, as
-///   `contraction` says;
+/// - `x`: `(S, 6, Cin)`; `weight`: `W_g` as `(15 · 6 · Cin, 6 · Cout)`;
 /// - returns `(P, 6, Cout)`.
-pub(super) fn conv(
-    x: Tensor<3>,
-    weight: Tensor<2>,
-    contraction: Contraction,
-    geometry: &ConvGeometry,
-) -> Tensor<3> {
+pub(super) fn conv(x: Tensor<3>, weight: Tensor<2>, geometry: &ConvGeometry) -> Tensor<3> {
     let [s, a, cin] = x.dims();
     let op = ConvOp {
         cin,
-        contraction,
         geometry: geometry.clone(),
     };
     let out = apply(op, [x.reshape([s, a * cin]), weight]);
@@ -586,13 +435,13 @@ pub(super) fn residual_join(y: Tensor<2>, shortcut: Tensor<2>, slope: f32) -> Te
 
 #[cfg(test)]
 mod tests {
+    use super::super::irreps::{self, IrrepConvOp};
     use super::*;
     use crate::backbone::NeighborIndices;
-    use crate::backbone::tables::WeightRows;
 
-    /// A conv op over `n` points on a helix, each with its 9 nearest indices as neighbours and
-    /// a sentinel column, and random features, weight and output gradient.
-    fn case(cin: usize, contraction: Contraction) -> (ConvOp, Vec<f32>, Vec<f32>, Vec<f32>) {
+    /// 60 points on a helix, each with its 9 nearest indices as neighbours and a sentinel
+    /// column.
+    fn helix_geometry() -> ConvGeometry {
         let n = 60;
         let points: Vec<[f32; 3]> = (0..n)
             .map(|i| {
@@ -610,43 +459,65 @@ mod tests {
             sentinel: n,
         };
         let device = burn::tensor::Device::flex();
-        let geometry =
-            ConvGeometry::new(&points, &points, &table, 0.0625, 0.05, &device).expect("geometry");
-        let op = ConvOp {
-            cin,
-            contraction,
-            geometry,
-        };
-        let (rows_per_query, depth) = op.feature_layout();
-        // W_g has 6 · Cout columns, the parameter Cout (Cout = 2 and 3 here).
-        let cols = if rows_per_query == 1 { 12 } else { 3 };
-        let values = |len: usize, seed: u64| -> Vec<f32> {
-            crate::test_util::uniform_values(len, seed)
-                .into_iter()
-                .map(|v| v as f32)
-                .collect()
-        };
-        let x = values(n * NUM_ANCHORS * cin, 1);
-        let weight = values(depth * cols, 2);
-        let grad = values(n * rows_per_query * cols, 3);
-        (op, x, weight, grad)
+        ConvGeometry::new(&points, &points, &table, 0.0625, 0.05, &device).expect("geometry")
     }
 
-    /// The same bytes whatever the chunking and the thread count.
+    fn values(len: usize, seed: u64) -> Vec<f32> {
+        crate::test_util::uniform_values(len, seed)
+            .into_iter()
+            .map(|v| v as f32)
+            .collect()
+    }
+
+    /// `(dx, dW)` of one op from `(threads, queries per chunk)`.
+    type Backward<'a> = Box<dyn Fn(usize) -> (Option<Vec<f32>>, Option<Vec<f32>>) + Sync + 'a>;
+
+    /// The same bytes whatever the chunking and the thread count: the expanded op (Cin = 2,
+    /// `W_g` with 6 · 2 columns) and the irrep ops of both tyings (Cin = 5, Cout = 3).
     #[test]
     fn conv_backward_is_deterministic_across_chunk_sizes_and_thread_counts() {
-        for (cin, contraction) in [
-            (2, Contraction::Expanded),
-            (5, Contraction::Sums(WeightRows::equivariant())),
-            (5, Contraction::Sums(WeightRows::reference())),
-        ] {
-            let (op, x, weight, grad) = case(cin, contraction);
+        let geometry = helix_geometry();
+        let n = geometry.num_queries;
+        let expanded = ConvOp {
+            cin: 2,
+            geometry: geometry.clone(),
+        };
+        let (x2, w2, g2) = (
+            values(n * NUM_ANCHORS * 2, 1),
+            values(NUM_KERNEL_POINTS * NUM_ANCHORS * 2 * 12, 2),
+            values(n * 12, 3),
+        );
+        let (x5, g5) = (
+            values(n * NUM_ANCHORS * 5, 4),
+            values(n * NUM_ANCHORS * 3, 5),
+        );
+        let ops: Vec<(IrrepConvOp, Vec<f32>)> =
+            [irreps::equivariant_basis(), irreps::reference_basis()]
+                .into_iter()
+                .map(|basis| {
+                    let op = IrrepConvOp {
+                        cin: 5,
+                        basis,
+                        geometry: geometry.clone(),
+                    };
+                    (op, values(basis.num_rows * 5 * 3, 6))
+                })
+                .collect();
+        let mut cases: Vec<Backward<'_>> = vec![Box::new(|chunk| {
+            convolve_backward(&g2, &x2, &w2, &expanded, [true, true], chunk)
+        })];
+        for (op, w5) in &ops {
+            cases.push(Box::new(|chunk| {
+                irreps::convolve_backward(&g5, &x5, w5, op, [true, true], chunk)
+            }));
+        }
+        for backward in &cases {
             let run = |threads: usize, per_chunk: usize| {
                 rayon::ThreadPoolBuilder::new()
                     .num_threads(threads)
                     .build()
                     .expect("pool")
-                    .install(|| convolve_backward(&grad, &x, &weight, &op, [true, true], per_chunk))
+                    .install(|| backward(per_chunk))
             };
             let (dx, dw) = run(1, 60);
             for (threads, per_chunk) in [(3, 60), (1, 7), (4, 13)] {

@@ -6,14 +6,15 @@ use burn::tensor::{Distribution, Int, TensorData};
 use serde::{Deserialize, Serialize};
 
 use super::geometry::ConvGeometry;
-use super::host::{CHUNK_FLOATS, Contraction, convolve};
+use super::host::{CHUNK_FLOATS, convolve};
 use super::tables::{
     NUM_ANCHORS, NUM_JOINT_ORBITS, NUM_KERNEL_ORBITS, NUM_KERNEL_POINTS, WeightRows,
 };
+use crate::host::HostView;
 
 /// Up to this many input channels the fused path multiplies the gathered features by the
-/// expanded weight instead: for the first layer (Cin = 1) the weight-row sums are mostly
-/// loop overhead.
+/// expanded weight instead: for the first layer (Cin = 1) the irrep features are mostly loop
+/// overhead.
 const EXPANDED_MAX_IN_DIM: usize = 4;
 
 /// How the convolution weight is parametrised (reference §3.4; derivation in `tables`).
@@ -71,8 +72,7 @@ impl KpConvInterSo3Config {
 
 /// `KPConvInterSO3`: influence-weighted neighbour gather, then one GEMM per chunk of queries
 /// against the expanded weight `W_g[k, a, r] = W[w(r, k, a)]`, gathered once per forward; on the
-/// fused CPU path ([`crate::host`]) against the parameter itself, after the weight-row sums (in
-/// the irrep basis of the anchors for inference).
+/// fused CPU path ([`crate::host`]) in the irrep basis of the anchors ([`super::irreps`]).
 #[derive(Module, Debug)]
 pub struct KpConvInterSo3 {
     /// The weight: `(6, 6, Cin, Cout)` (`Reference`) or `(27, 1, Cin, Cout)` (`Equivariant`).
@@ -190,49 +190,37 @@ impl KpConvInterSo3 {
 
     /// The fused-kernel path of [`Self::forward`] (see [`crate::host`]): for a few input
     /// channels, the gathered features times the expanded weight ([`super::host::convolve_expanded`]);
-    /// otherwise the weight-row sums `G` of the gathered features ([`super::host::orbit_sums`]), then
-    /// the GEMM `(P · 6, rows · Cin) × (rows · Cin, Cout)` against the parameter itself; the depth is
-    /// 27 · Cin (36 · Cin for `Reference`) instead of 90 · Cin. Inference runs that map in the
-    /// irrep basis of the anchors ([`super::irreps`]: 60 instead of 162 GEMM rows per query and
-    /// input channel, 98 instead of 216 for `Reference`), with the weight-row sums as its twin.
-    /// On the training path ([`crate::host::trainable`]) the weight-row sums run as one autodiff
-    /// node with a hand-written backward ([`super::backward::conv`]).
+    /// otherwise the same map in the irrep basis of the anchors ([`super::irreps`]: per query and
+    /// input channel 60 GEMM rows for `Equivariant`, 98 for `Reference`, against the 6 · 90 of
+    /// `W_g`). On the training path ([`crate::host::trainable`]) each runs as one autodiff node
+    /// with a hand-written backward ([`super::backward::conv`], [`super::irreps::conv`]).
     ///
     /// # Shapes
     /// As [`Self::forward`].
     fn forward_fused(&self, x: Tensor<3>, geometry: &ConvGeometry) -> Tensor<3> {
         let cin = self.in_dim();
-        let (contraction, weight) = if cin <= EXPANDED_MAX_IN_DIM {
-            (Contraction::Expanded, self.expanded_weight())
-        } else {
-            let [r0, r1, _, cout] = self.weights.dims();
-            (
-                Contraction::Sums(self.weight_rows.clone()),
-                self.weights.val().reshape([r0 * r1 * cin, cout]),
-            )
-        };
-        if crate::host::trainable(&x) {
-            return super::backward::conv(x, weight, contraction, geometry);
-        }
         let device = x.device();
-        let (x, weight) = (
-            crate::host::HostView::new(&x),
-            crate::host::HostView::new(&weight),
-        );
-        let out = match contraction {
-            // Inference: the same map in the irrep basis, with 2.2-2.7x fewer GEMM rows.
-            Contraction::Sums(_) => {
-                let basis = match self.parametrization {
-                    WeightParametrization::Equivariant => super::irreps::equivariant_basis(),
-                    WeightParametrization::Reference => super::irreps::reference_basis(),
-                };
-                super::irreps::convolve(x.values(), cin, weight.values(), geometry, basis)
-            }
-            Contraction::Expanded => {
-                convolve(x.values(), cin, weight.values(), &contraction, geometry)
-            }
-        };
         let shape = [geometry.num_queries, NUM_ANCHORS, self.out_dim()];
+        if cin <= EXPANDED_MAX_IN_DIM {
+            let weight = self.expanded_weight();
+            if crate::host::trainable(&x) {
+                return super::backward::conv(x, weight, geometry);
+            }
+            let (x, weight) = (HostView::new(&x), HostView::new(&weight));
+            let out = convolve(x.values(), cin, weight.values(), geometry);
+            return crate::host::from_host(out, shape, &device);
+        }
+        let basis = match self.parametrization {
+            WeightParametrization::Equivariant => super::irreps::equivariant_basis(),
+            WeightParametrization::Reference => super::irreps::reference_basis(),
+        };
+        let [r0, r1, _, cout] = self.weights.dims();
+        let weight = self.weights.val().reshape([r0 * r1 * cin, cout]);
+        if crate::host::trainable(&x) {
+            return super::irreps::conv(x, weight, basis, geometry);
+        }
+        let (x, weight) = (HostView::new(&x), HostView::new(&weight));
+        let out = super::irreps::convolve(x.values(), cin, weight.values(), geometry, basis);
         crate::host::from_host(out, shape, &device)
     }
 }

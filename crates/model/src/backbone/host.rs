@@ -1,22 +1,21 @@
 //! Fused CPU kernels of the backbone's inference path (see [`crate::host`]): the convolution's
-//! gather, influence contraction and weight-row sums in one pass per query, max pooling and
-//! GroupNorm with its activation. Each has a composed-op twin in `conv` / `blocks`; tests
-//! compare the two.
+//! gather and influence contraction in one pass per query (and its transpose, the scatter of the
+//! backward), the convolution for a few input channels, max pooling and GroupNorm with its
+//! activation. Each has a composed-op twin in `conv` / `blocks`; tests compare the two.
 
 use rayon::prelude::*;
 
 use super::geometry::ConvGeometry;
-use super::tables::{NUM_ANCHORS, NUM_KERNEL_POINTS, WeightRows};
+use super::tables::{NUM_ANCHORS, NUM_KERNEL_POINTS};
 
+/// Support points per rayon task of the convolution's scatter-add.
+const SUPPORT_PER_TASK: usize = 64;
 /// Queries per rayon task (the per-query work is 10–100 µs).
 pub(super) const QUERIES_PER_TASK: usize = 16;
 /// Largest number of floats of the gathered neighbour features held at once; the queries are
 /// processed in chunks of this size so memory stays bounded on large clouds.
 pub(crate) const CHUNK_FLOATS: usize = 1 << 23;
-/// Largest weight (floats) the fused path applies per tile of queries: it stays in the L2
-/// cache beside the tile (1 MiB).
-const TILED_WEIGHT_FLOATS: usize = 1 << 18;
-/// Floats of weight-row sums per tile of queries (512 KiB).
+/// Floats of gathered features per tile of queries (512 KiB).
 const TILE_FLOATS: usize = 1 << 17;
 /// GroupNorm epsilon of the official code (`nn.GroupNorm` default).
 pub const GROUP_NORM_EPS: f64 = 1e-5;
@@ -24,62 +23,9 @@ pub const GROUP_NORM_EPS: f64 = 1e-5;
 /// result does not depend on the thread count.
 const ROWS_PER_PARTIAL: usize = 4096;
 
-/// `members[r · rows + w]`: the (kernel point, input anchor) pairs `k · 6 + a` summed into
-/// `G[r, w]` (1, 2 or 4 of them).
-pub(super) fn orbit_members(rows: &WeightRows) -> Vec<Vec<usize>> {
-    let mut members = vec![Vec::new(); NUM_ANCHORS * rows.num_rows];
-    for k in 0..NUM_KERNEL_POINTS {
-        for a in 0..NUM_ANCHORS {
-            for r in 0..NUM_ANCHORS {
-                members[r * rows.num_rows + rows.row(r, k, a)].push(k * NUM_ANCHORS + a);
-            }
-        }
-    }
-    members
-}
-
-/// Per-thread buffers of [`query_sums`].
-struct QueryScratch {
-    /// `F[k, a, c]` of one query.
-    gathered: Vec<f32>,
-    /// The non-zero influences of one query: (support point, kernel point, influence).
-    nonzero: Vec<(usize, usize, f32)>,
-}
-
-impl QueryScratch {
-    fn new(cin: usize, geometry: &ConvGeometry) -> Self {
-        Self {
-            gathered: vec![0.0; NUM_KERNEL_POINTS * NUM_ANCHORS * cin],
-            nonzero: vec![(0, 0, 0.0); NUM_KERNEL_POINTS * geometry.num_neighbors],
-        }
-    }
-}
-
-/// The row sums `g = G[p]` (`(6, rows, Cin)`) of query `p`, see [`orbit_sums`].
-fn query_sums(
-    g: &mut [f32],
-    p: usize,
-    x: &[f32],
-    cin: usize,
-    geometry: &ConvGeometry,
-    members: &[Vec<usize>],
-    scratch: &mut QueryScratch,
-) {
-    let QueryScratch { gathered, nonzero } = scratch;
-    query_gather(gathered, p, x, cin, geometry, nonzero);
-    for (gw, pairs) in g.chunks_exact_mut(cin).zip(members) {
-        let (first, rest) = pairs.split_first().expect("every row has a pair");
-        gw.copy_from_slice(&gathered[first * cin..(first + 1) * cin]);
-        for &ka in rest {
-            gw.iter_mut()
-                .zip(&gathered[ka * cin..(ka + 1) * cin])
-                .for_each(|(o, &v)| *o += v);
-        }
-    }
-}
-
-/// The gathered, influence-weighted features `f = F[p]` (`(15, 6, Cin)`) of query `p`, see
-/// [`orbit_sums`]; `nonzero` is scratch for `15 · n` entries.
+/// The gathered, influence-weighted features `F[p, k, a, c] = Σ_j h[p, k, j] x[nb[p, j], a, c]`
+/// (`(15, 6, Cin)`) of query `p` (sentinel neighbours contribute nothing); `nonzero` is
+/// scratch for `15 · n` entries.
 pub(super) fn query_gather(
     gathered: &mut [f32],
     p: usize,
@@ -110,117 +56,8 @@ pub(super) fn query_gather(
     }
 }
 
-/// The row sums `G[p, r, w, c] = Σ_{(k, a): w(r, k, a) = w} F[p, k, a, c]` of the gathered,
-/// influence-weighted features `F[p, k, a, c] = Σ_j h[p, k, j] x[nb[p, j], a, c]`, for the
-/// queries `queries` (sentinel neighbours contribute nothing). Contracting `G` with the
-/// `(rows, Cin, Cout)` weight is the convolution, with GEMM depth `rows · Cin` instead of
-/// `15 · 6 · Cin`.
-///
-/// # Shapes
-/// - `x`: `(S, 6, Cin)` row-major;
-/// - `out`: `(len(queries), 6, rows, Cin)` row-major.
-pub fn orbit_sums(
-    out: &mut [f32],
-    x: &[f32],
-    cin: usize,
-    geometry: &ConvGeometry,
-    rows: &WeightRows,
-    queries: std::ops::Range<usize>,
-) {
-    let members = orbit_members(rows);
-    let out_width = NUM_ANCHORS * rows.num_rows * cin;
-    out.par_chunks_mut(QUERIES_PER_TASK * out_width)
-        .enumerate()
-        .for_each_init(
-            || QueryScratch::new(cin, geometry),
-            |scratch, (task, block)| {
-                for (i, g) in block.chunks_mut(out_width).enumerate() {
-                    let p = queries.start + task * QUERIES_PER_TASK + i;
-                    query_sums(g, p, x, cin, geometry, &members, scratch);
-                }
-            },
-        );
-}
-
-/// The whole convolution `out[p, r] = Σ_w G[p, r, w] · W[w]` for a weight small enough to stay
-/// in cache: each rayon task computes the row sums of a few queries ([`orbit_sums`]) into a
-/// cache-sized tile and multiplies it straight into its rows of the output.
-///
-/// # Shapes
-/// - `x`: `(S, 6, Cin)`, `weight`: `(rows · Cin, Cout)`, both row-major;
-/// - returns `(P, 6, Cout)` row-major.
-pub fn convolve_tiled(
-    x: &[f32],
-    cin: usize,
-    weight: &[f32],
-    geometry: &ConvGeometry,
-    rows: &WeightRows,
-    queries_per_tile: usize,
-) -> Vec<f32> {
-    let members = orbit_members(rows);
-    let depth = rows.num_rows * cin;
-    let cout = weight.len() / depth;
-    let mut out = crate::host::zeroed(geometry.num_queries * NUM_ANCHORS * cout);
-    out.par_chunks_mut(queries_per_tile * NUM_ANCHORS * cout)
-        .enumerate()
-        .for_each_init(
-            || {
-                let sums = vec![0.0f32; queries_per_tile * NUM_ANCHORS * depth];
-                (sums, QueryScratch::new(cin, geometry))
-            },
-            |(sums, scratch), (tile, out)| {
-                let count = out.len() / (NUM_ANCHORS * cout);
-                let sums = &mut sums[..count * NUM_ANCHORS * depth];
-                for (i, g) in sums.chunks_exact_mut(NUM_ANCHORS * depth).enumerate() {
-                    let p = tile * queries_per_tile + i;
-                    query_sums(g, p, x, cin, geometry, &members, scratch);
-                }
-                contract_sums(out, sums, weight, cout, false);
-            },
-        );
-    out
-}
-
-/// The convolution of [`convolve_tiled`] for a weight too large to stay in cache: per chunk of
-/// `queries_per_chunk` queries, their row sums ([`orbit_sums`], in parallel) into one reused
-/// buffer, then one parallel GEMM into the chunk's rows of the output.
-///
-/// # Shapes
-/// As [`convolve_tiled`].
-pub fn convolve_chunked(
-    x: &[f32],
-    cin: usize,
-    weight: &[f32],
-    geometry: &ConvGeometry,
-    rows: &WeightRows,
-    queries_per_chunk: usize,
-) -> Vec<f32> {
-    let depth = rows.num_rows * cin;
-    let cout = weight.len() / depth;
-    let mut out = crate::host::zeroed(geometry.num_queries * NUM_ANCHORS * cout);
-    let mut sums = crate::host::zeroed(queries_per_chunk * NUM_ANCHORS * depth);
-    for (i, out) in out
-        .chunks_mut(queries_per_chunk * NUM_ANCHORS * cout)
-        .enumerate()
-    {
-        let start = i * queries_per_chunk;
-        let count = out.len() / (NUM_ANCHORS * cout);
-        let sums = &mut sums[..count * NUM_ANCHORS * depth];
-        orbit_sums(sums, x, cin, geometry, rows, start..start + count);
-        contract_sums(out, sums, weight, cout, true);
-    }
-    out
-}
-
-/// `out = G · W` for row sums `G` (`(rows, depth)`) and a `(depth, cout)` weight, all
-/// row-major; `parallel` as in [`crate::host::gemm`].
-fn contract_sums(out: &mut [f32], sums: &[f32], weight: &[f32], cout: usize, parallel: bool) {
-    let (rows, depth) = (out.len() / cout, weight.len() / cout);
-    crate::host::gemm(out, sums, weight, [rows, depth, cout], false, parallel);
-}
-
-/// The convolution for very few input channels, where the weight-row sums cost more than
-/// they save: `out[p] = F[p] · W_g` with the expanded weight `W_g` (`(15 · 6 · Cin, 6 · Cout)`,
+/// The convolution for very few input channels, where the irrep features cost more than they
+/// save: `out[p] = F[p] · W_g` with the expanded weight `W_g` (`(15 · 6 · Cin, 6 · Cout)`,
 /// rows `(k, a, c)`, columns `(r, d)`), per tile of queries.
 ///
 /// # Shapes
@@ -257,81 +94,107 @@ pub fn convolve_expanded(
     out
 }
 
-/// How the fused convolution contracts the gathered features with its weight.
-#[derive(Debug, Clone)]
-pub(crate) enum Contraction {
-    /// The gathered features `F` (`(15 · 6 · Cin)` per query) times the expanded weight `W_g`
-    /// (`(15 · 6 · Cin, 6 · Cout)`).
-    Expanded,
-    /// The weight-row sums `G` (`(6, rows · Cin)` per query) times the parameter
-    /// (`(rows · Cin, Cout)`).
-    Sums(WeightRows),
-}
-
-/// The fused convolution on host buffers: [`convolve_expanded`], or for the row sums a
-/// weight that fits in cache applied per tile of queries while their `G` is still in cache
-/// ([`convolve_tiled`]), a larger one per chunk of queries by one parallel GEMM
-/// ([`convolve_chunked`]).
+/// The fused convolution for a few input channels on host buffers ([`convolve_expanded`], per
+/// tile of queries that stays in cache); more channels take the irrep basis
+/// (`super::irreps::convolve`).
 ///
 /// # Shapes
-/// - `x`: `(S, 6, Cin)` row-major;
-/// - `weight`: `W_g` or the parameter, as `contraction` says, row-major;
+/// - `x`: `(S, 6, Cin)`, `expanded`: `W_g` as `(15 · 6 · Cin, 6 · Cout)`, both row-major;
 /// - returns `(P, 6, Cout)` row-major.
 pub(crate) fn convolve(
     x: &[f32],
     cin: usize,
-    weight: &[f32],
-    contraction: &Contraction,
+    expanded: &[f32],
     geometry: &ConvGeometry,
 ) -> Vec<f32> {
+    let depth = NUM_KERNEL_POINTS * NUM_ANCHORS * cin;
     if crate::profile::enabled() {
-        count_arithmetic(cin, weight.len(), contraction, geometry);
+        // The gather (a multiply-add per non-zero influence and input channel of each anchor)
+        // and the GEMM.
+        let nonzero = geometry.influence.iter().filter(|&&w| w != 0.0).count();
+        crate::profile::gemm(
+            [geometry.num_queries, depth, expanded.len() / depth],
+            true,
+            1,
+        );
+        crate::profile::flops(2.0 * nonzero as f64 * (NUM_ANCHORS * cin) as f64);
     }
-    match contraction {
-        Contraction::Expanded => {
-            let per_tile = (TILE_FLOATS / (NUM_KERNEL_POINTS * NUM_ANCHORS * cin)).max(1);
-            convolve_expanded(x, cin, weight, geometry, per_tile)
+    convolve_expanded(x, cin, expanded, geometry, (TILE_FLOATS / depth).max(1))
+}
+
+/// For each support point, the flat neighbour entries `p · n + j` that name it, ascending.
+pub(super) struct TransposedNeighbors {
+    /// Support point `s` owns `entries[offsets[s]..offsets[s + 1]]`.
+    pub(super) offsets: Vec<usize>,
+    entries: Vec<usize>,
+}
+
+impl TransposedNeighbors {
+    pub(super) fn new(geometry: &ConvGeometry) -> Self {
+        let s = geometry.num_support;
+        let mut offsets = vec![0usize; s + 1];
+        for &i in geometry.neighbors.iter().filter(|&&i| i < s) {
+            offsets[i + 1] += 1;
         }
-        Contraction::Sums(rows) => {
-            let depth = rows.num_rows * cin;
-            if weight.len() <= TILED_WEIGHT_FLOATS {
-                let per_tile = (TILE_FLOATS / (NUM_ANCHORS * depth)).max(1);
-                convolve_tiled(x, cin, weight, geometry, rows, per_tile)
-            } else {
-                let per_chunk =
-                    (CHUNK_FLOATS / (NUM_ANCHORS * depth)).clamp(1, geometry.num_queries.max(1));
-                convolve_chunked(x, cin, weight, geometry, rows, per_chunk)
+        for i in 0..s {
+            offsets[i + 1] += offsets[i];
+        }
+        let mut next = offsets[..s].to_vec();
+        let mut entries = vec![0; offsets[s]];
+        for (e, &i) in geometry.neighbors.iter().enumerate() {
+            if i < s {
+                entries[next[i]] = e;
+                next[i] += 1;
             }
         }
+        Self { offsets, entries }
     }
 }
 
-/// Counts the arithmetic of [`convolve`] in the open profile span: the gather (a multiply-add
-/// per non-zero influence and input channel of each anchor), the weight-row sums (an add per
-/// (kernel point, anchor) pair beyond the first of its row) and the GEMM.
-fn count_arithmetic(
+/// The gathered-feature gradients `dF` (`(end − start, 15, 6 · Cin)`) of a chunk of queries.
+pub(super) struct Chunk<'a> {
+    pub(super) start: usize,
+    pub(super) end: usize,
+    pub(super) d_gathered: &'a [f32],
+}
+
+/// `dx[s] += Σ_{(p, j): nb[p, j] = s} Σ_k h[p, k, j] dF[p, k]` over the chunk's queries, in
+/// parallel over support points; `cursors[s]` is where support point `s` resumes in its
+/// ascending entries, so every row adds its terms in query order whatever the chunking.
+pub(super) fn scatter(
+    dx: &mut [f32],
+    chunk: &Chunk<'_>,
     cin: usize,
-    weight_len: usize,
-    contraction: &Contraction,
     geometry: &ConvGeometry,
+    transposed: &TransposedNeighbors,
+    cursors: &mut [usize],
 ) {
-    let nonzero = geometry.influence.iter().filter(|&&w| w != 0.0).count();
-    let (p, a) = (geometry.num_queries, NUM_ANCHORS);
-    let gather = 2.0 * nonzero as f64 * (a * cin) as f64;
-    match contraction {
-        Contraction::Expanded => {
-            let depth = NUM_KERNEL_POINTS * a * cin;
-            crate::profile::gemm([p, depth, weight_len / depth], true, 1);
-            crate::profile::flops(gather);
-        }
-        Contraction::Sums(rows) => {
-            let depth = rows.num_rows * cin;
-            crate::profile::gemm([p * a, depth, weight_len / depth], true, 1);
-            let pairs = NUM_KERNEL_POINTS * a * a;
-            let sums = (pairs - a * rows.num_rows) as f64 * (p * cin) as f64;
-            crate::profile::flops(gather + sums);
-        }
-    }
+    let width = NUM_ANCHORS * cin;
+    let n = geometry.num_neighbors;
+    dx.par_chunks_mut(width)
+        .zip(cursors.par_iter_mut())
+        .enumerate()
+        .with_min_len(SUPPORT_PER_TASK)
+        .for_each(|(s, (row, cursor))| {
+            let end = transposed.offsets[s + 1];
+            while *cursor < end {
+                let e = transposed.entries[*cursor];
+                let (p, j) = (e / n, e % n);
+                if p >= chunk.end {
+                    break;
+                }
+                let h = &geometry.influence[p * NUM_KERNEL_POINTS * n..][..NUM_KERNEL_POINTS * n];
+                let df = &chunk.d_gathered[(p - chunk.start) * NUM_KERNEL_POINTS * width..]
+                    [..NUM_KERNEL_POINTS * width];
+                for (k, dfk) in df.chunks_exact(width).enumerate() {
+                    let w = h[k * n + j];
+                    if w != 0.0 {
+                        row.iter_mut().zip(dfk).for_each(|(o, &v)| *o += w * v);
+                    }
+                }
+                *cursor += 1;
+            }
+        });
 }
 
 /// Max over each query's neighbours, a zero row standing for the sentinel (the official

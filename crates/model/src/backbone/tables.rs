@@ -24,11 +24,8 @@
 //! Both parametrisations read `W_g[k, a, r] = W[w(r, k, a)]` for a weight row `w` ([`WeightRows`]).
 //! With composed ops (autodiff, GPU) the convolution gathers the expanded `W_g` once per forward
 //! (a differentiable row select) and contracts with one GEMM of depth `15 · 6 · Cin`. The fused
-//! CPU path ([`super::host::orbit_sums`]) first sums the gathered features over the pairs that
-//! share a row, `G[r, w] = Σ_{w(r,k,a) = w} F[k, a]`, and contracts `G` with the parameter itself:
-//! depth `27 · Cin` (`36 · Cin` for the reference layout), 3.3× fewer multiply-adds. As composed
-//! burn ops those sums are inner-dimension selects that cost more than the GEMM they save.
-//! Inference goes one step further in the irrep basis of the anchors (`super::irreps`).
+//! CPU path contracts in the irrep basis of the anchors instead (`super::irreps`): 60 GEMM rows
+//! of depth `Cin` per query (98 for the reference layout) against `6 · 90`.
 
 use std::sync::OnceLock;
 
