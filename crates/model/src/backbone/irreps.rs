@@ -245,16 +245,7 @@ impl IrrepBasis {
             let mut out = vec![0.0f32; part.multiplicity() * block];
             out.par_chunks_mut(block).enumerate().for_each(|(m, out)| {
                 let t = &part.transform[m * self.num_rows..(m + 1) * self.num_rows];
-                let mut sum = vec![0.0f64; block];
-                for (w, &c) in t.iter().enumerate() {
-                    if c.abs() > INDEPENDENCE_TOLERANCE {
-                        let src = &weight[w * block..(w + 1) * block];
-                        sum.iter_mut()
-                            .zip(src)
-                            .for_each(|(s, &v)| *s += c * f64::from(v));
-                    }
-                }
-                out.iter_mut().zip(&sum).for_each(|(o, &s)| *o = s as f32);
+                weighted_sum(out, t.iter().copied().zip(weight.chunks_exact(block)));
             });
             out
         })
@@ -274,19 +265,11 @@ impl IrrepBasis {
         let block = cin * cout;
         let mut out = vec![0.0f32; self.num_rows * block];
         out.par_chunks_mut(block).enumerate().for_each(|(w, out)| {
-            let mut sum = vec![0.0f64; block];
-            for (part, d) in self.parts.iter().zip(d_theta) {
-                for m in 0..part.multiplicity() {
-                    let c = part.transform[m * self.num_rows + w];
-                    if c.abs() > INDEPENDENCE_TOLERANCE {
-                        let src = &d[m * block..(m + 1) * block];
-                        sum.iter_mut()
-                            .zip(src)
-                            .for_each(|(s, &v)| *s += c * f64::from(v));
-                    }
-                }
-            }
-            out.iter_mut().zip(&sum).for_each(|(o, &s)| *o = s as f32);
+            let terms = self.parts.iter().zip(d_theta).flat_map(|(part, d)| {
+                let t = part.transform.iter().skip(w).step_by(self.num_rows);
+                t.copied().zip(d.chunks_exact(block))
+            });
+            weighted_sum(out, terms);
         });
         out
     }
@@ -295,6 +278,17 @@ impl IrrepBasis {
     pub fn feature_width(&self) -> usize {
         self.parts.iter().map(|p| p.dim * p.multiplicity()).sum()
     }
+}
+
+/// `out = Σ c · src` over the terms whose `c` is not zero, summed in `f64`, then rounded.
+fn weighted_sum<'a>(out: &mut [f32], terms: impl Iterator<Item = (f64, &'a [f32])>) {
+    let mut sum = vec![0.0f64; out.len()];
+    for (c, src) in terms.filter(|(c, _)| c.abs() > INDEPENDENCE_TOLERANCE) {
+        sum.iter_mut()
+            .zip(src)
+            .for_each(|(s, &v)| *s += c * f64::from(v));
+    }
+    out.iter_mut().zip(&sum).for_each(|(o, &s)| *o = s as f32);
 }
 
 /// `U_ρ L_w` for one row `u` of `U`: `v[k · 6 + a] = Σ_r u[r] [w(r, k, a) = w]`.
