@@ -1,5 +1,9 @@
 //! The trainer learns: the tiny model overfits one synthetic pair, its loss falls by at least
 //! half and the test-time inlier ratio on that pair rises from 0 to above 0.5.
+//!
+//! The inlier ratio takes off late and at a chaotic moment: after 300 steps it was 0.49 on one
+//! trajectory and 0.92 after scaling one convolution's weight gradient by 1 + 1e-6 (0.24, 0.35,
+//! 0.49 at steps 280, 290, 300: still climbing). 400 steps put the test past that knee.
 
 use std::path::Path;
 use std::sync::atomic::AtomicBool;
@@ -11,7 +15,7 @@ use se3et_train::log::LogRecord;
 use se3et_train::validate::{self, PreparedPair};
 use se3et_train::{Quiet, RunOutcome, TrainConfig, Trainer};
 
-const STEPS: usize = 300;
+const STEPS: usize = 400;
 
 #[test]
 fn the_tiny_model_overfits_one_synthetic_pair() {
@@ -86,7 +90,6 @@ fn the_tiny_model_overfits_one_synthetic_pair() {
         before.loss,
         after.loss
     );
-    // 300 steps reach about 0.9 (150 reach about 0.2).
     assert!(
         after.ir > 0.5 && after.ir > before.ir,
         "inlier ratio {:.3} -> {:.3}",
