@@ -25,7 +25,7 @@ const ROWS_PER_PARTIAL: usize = 4096;
 /// features). Backward, per chunk of queries: `dW_g += Fᵀ · dy` (the features recomputed, not
 /// stored), `dF = dy · W_gᵀ`, scattered onto the support rows in parallel over support points,
 /// each adding its `(query, neighbour)` entries in a fixed order. More channels take the irrep
-/// basis (`super::irreps::conv`).
+/// basis (`super::irrep_conv::conv`).
 #[derive(Debug)]
 struct ConvOp {
     cin: usize,
@@ -102,14 +102,13 @@ fn convolve_backward(
     let weight = MatRef::from_row_major_slice(weight, depth, cols);
     for start in (0..queries).step_by(per_chunk) {
         let count = per_chunk.min(queries - start);
-        let m = count;
-        let g = MatRef::from_row_major_slice(&grad[start * cols..][..m * cols], m, cols);
+        let g = MatRef::from_row_major_slice(&grad[start * cols..][..count * cols], count, cols);
         let features = &mut features[..count * depth];
         if let Some(dw) = &mut dw {
             gather(features, x, cin, geometry, start);
             matmul_views(
                 MatMut::from_row_major_slice_mut(dw, depth, cols),
-                MatRef::from_row_major_slice(features, m, depth).transpose(),
+                MatRef::from_row_major_slice(features, count, depth).transpose(),
                 g,
                 true,
                 true,
@@ -117,7 +116,7 @@ fn convolve_backward(
         }
         if let (Some(dx), Some(transposed), Some(cursors)) = (&mut dx, &transposed, &mut cursors) {
             matmul_views(
-                MatMut::from_row_major_slice_mut(features, m, depth),
+                MatMut::from_row_major_slice_mut(features, count, depth),
                 g,
                 weight.transpose(),
                 false,
@@ -435,7 +434,8 @@ pub(super) fn residual_join(y: Tensor<2>, shortcut: Tensor<2>, slope: f32) -> Te
 
 #[cfg(test)]
 mod tests {
-    use super::super::irreps::{self, IrrepConvOp};
+    use super::super::irrep_conv::{self, IrrepConvOp};
+    use super::super::irreps;
     use super::*;
     use crate::backbone::NeighborIndices;
 
@@ -508,7 +508,7 @@ mod tests {
         })];
         for (op, w5) in &ops {
             cases.push(Box::new(|chunk| {
-                irreps::convolve_backward(&g5, &x5, w5, op, [true, true], chunk)
+                irrep_conv::convolve_backward(&g5, &x5, w5, op, [true, true], chunk)
             }));
         }
         for backward in &cases {

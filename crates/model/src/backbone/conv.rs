@@ -193,7 +193,7 @@ impl KpConvInterSo3 {
     /// otherwise the same map in the irrep basis of the anchors ([`super::irreps`]: per query and
     /// input channel 60 GEMM rows for `Equivariant`, 98 for `Reference`, against the 6 · 90 of
     /// `W_g`). On the training path ([`crate::host::trainable`]) each runs as one autodiff node
-    /// with a hand-written backward ([`super::backward::conv`], [`super::irreps::conv`]).
+    /// with a hand-written backward ([`super::backward::conv`], [`super::irrep_conv::conv`]).
     ///
     /// # Shapes
     /// As [`Self::forward`].
@@ -217,10 +217,10 @@ impl KpConvInterSo3 {
         let [r0, r1, _, cout] = self.weights.dims();
         let weight = self.weights.val().reshape([r0 * r1 * cin, cout]);
         if crate::host::trainable(&x) {
-            return super::irreps::conv(x, weight, basis, geometry);
+            return super::irrep_conv::conv(x, weight, basis, geometry);
         }
         let (x, weight) = (HostView::new(&x), HostView::new(&weight));
-        let out = super::irreps::convolve(x.values(), cin, weight.values(), geometry, basis);
+        let out = super::irrep_conv::convolve(x.values(), cin, weight.values(), geometry, basis);
         crate::host::from_host(out, shape, &device)
     }
 }

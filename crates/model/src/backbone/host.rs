@@ -96,7 +96,7 @@ pub fn convolve_expanded(
 
 /// The fused convolution for a few input channels on host buffers ([`convolve_expanded`], per
 /// tile of queries that stays in cache); more channels take the irrep basis
-/// (`super::irreps::convolve`).
+/// (`super::irrep_conv::convolve`).
 ///
 /// # Shapes
 /// - `x`: `(S, 6, Cin)`, `expanded`: `W_g` as `(15 · 6 · Cin, 6 · Cout)`, both row-major;

@@ -20,6 +20,7 @@ pub mod blocks;
 pub mod conv;
 pub mod geometry;
 pub mod host;
+pub mod irrep_conv;
 pub mod irreps;
 pub mod tables;
 
