@@ -109,17 +109,21 @@ pub(crate) fn convolve(
 ) -> Vec<f32> {
     let depth = NUM_KERNEL_POINTS * NUM_ANCHORS * cin;
     if crate::profile::enabled() {
-        // The gather (a multiply-add per non-zero influence and input channel of each anchor)
-        // and the GEMM.
-        let nonzero = geometry.influence.iter().filter(|&&w| w != 0.0).count();
         crate::profile::gemm(
             [geometry.num_queries, depth, expanded.len() / depth],
             true,
             1,
         );
-        crate::profile::flops(2.0 * nonzero as f64 * (NUM_ANCHORS * cin) as f64);
+        crate::profile::flops(gather_flops(cin, geometry));
     }
     convolve_expanded(x, cin, expanded, geometry, (TILE_FLOATS / depth).max(1))
+}
+
+/// The arithmetic of [`query_gather`] over every query, for the profile: a multiply-add per
+/// non-zero influence and input channel of each anchor.
+pub(super) fn gather_flops(cin: usize, geometry: &ConvGeometry) -> f64 {
+    let nonzero = geometry.influence.iter().filter(|&&w| w != 0.0).count();
+    2.0 * nonzero as f64 * (NUM_ANCHORS * cin) as f64
 }
 
 /// For each support point, the flat neighbour entries `p · n + j` that name it, ascending.

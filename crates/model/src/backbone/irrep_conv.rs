@@ -8,7 +8,7 @@ use faer::{MatMut, MatRef};
 use rayon::prelude::*;
 
 use super::geometry::ConvGeometry;
-use super::host::{CHUNK_FLOATS, Chunk, TransposedNeighbors, query_gather, scatter};
+use super::host::{CHUNK_FLOATS, Chunk, TransposedNeighbors, gather_flops, query_gather, scatter};
 use super::irreps::{INDEPENDENCE_TOLERANCE, IrrepBasis, NUM_PARTS, PAIRS};
 use super::tables::{NUM_ANCHORS, NUM_KERNEL_POINTS};
 use crate::backward::{FusedOp, apply};
@@ -67,12 +67,8 @@ struct Block {
 
 impl Block {
     fn new(queries: usize, cin: usize, cout: usize, basis: &IrrepBasis) -> Self {
-        let widths = basis
-            .parts
-            .each_ref()
-            .map(|p| p.dim * p.multiplicity() * cin);
         Self {
-            z: widths.map(|w| vec![0.0; queries * w]),
+            z: feature_widths(basis, cin).map(|w| vec![0.0; queries * w]),
             y: basis
                 .parts
                 .each_ref()
@@ -82,16 +78,16 @@ impl Block {
 }
 
 /// The convolution of the queries `first..first + count` into `out` (`(count, 6, Cout)`):
-/// features, one GEMM per part, the change back to anchors; `parallel` spreads each step over
-/// the rayon pool (inside a rayon task pass `false`).
+/// features, one GEMM per part, the change back to anchors. With a `scratch` (inside a rayon
+/// task) every step runs on this thread; without one each spreads over the rayon pool.
 fn convolve_block(
     out: &mut [f32],
     first: usize,
     block: &mut Block,
-    scratch: &mut GatherScratch,
+    scratch: Option<&mut GatherScratch>,
     input: &Input<'_>,
-    parallel: bool,
 ) {
+    let parallel = scratch.is_none();
     let Input {
         cin,
         cout,
@@ -101,7 +97,7 @@ fn convolve_block(
     } = *input;
     let count = out.len() / (NUM_ANCHORS * cout);
     let widths = feature_widths(basis, cin);
-    block_features(&mut block.z, first, count, scratch, input, parallel);
+    block_features(&mut block.z, first, count, scratch, input);
     for (q, part) in basis.parts.iter().enumerate() {
         let m = count * part.dim;
         crate::host::gemm(
@@ -145,14 +141,13 @@ fn feature_widths(basis: &IrrepBasis, cin: usize) -> [usize; NUM_PARTS] {
 }
 
 /// The irrep features of the queries `first..first + count` into `z` (per part
-/// `(count · dim ρ, n_ρ · Cin)`); `parallel` as in [`convolve_block`].
+/// `(count · dim ρ, n_ρ · Cin)`); `scratch` as in [`convolve_block`].
 fn block_features(
     z: &mut [Vec<f32>; NUM_PARTS],
     first: usize,
     count: usize,
-    scratch: &mut GatherScratch,
+    scratch: Option<&mut GatherScratch>,
     input: &Input<'_>,
-    parallel: bool,
 ) {
     let Input {
         x,
@@ -168,7 +163,15 @@ fn block_features(
         &mut ze[..count * widths[1]],
         &mut zt[..count * widths[2]],
     );
-    if parallel {
+    if let Some(scratch) = scratch {
+        let rows = za
+            .chunks_exact_mut(widths[0])
+            .zip(ze.chunks_exact_mut(widths[1]))
+            .zip(zt.chunks_exact_mut(widths[2]));
+        for (i, ((a, e), t)) in rows.enumerate() {
+            query_features([a, e, t], first + i, x, cin, geometry, basis, scratch);
+        }
+    } else {
         za.par_chunks_exact_mut(widths[0])
             .zip(ze.par_chunks_exact_mut(widths[1]))
             .zip(zt.par_chunks_exact_mut(widths[2]))
@@ -179,14 +182,6 @@ fn block_features(
                     query_features([a, e, t], first + i, x, cin, geometry, basis, s);
                 },
             );
-    } else {
-        let rows = za
-            .chunks_exact_mut(widths[0])
-            .zip(ze.chunks_exact_mut(widths[1]))
-            .zip(zt.chunks_exact_mut(widths[2]));
-        for (i, ((a, e), t)) in rows.enumerate() {
-            query_features([a, e, t], first + i, x, cin, geometry, basis, scratch);
-        }
     }
 }
 
@@ -238,21 +233,13 @@ pub fn convolve_with(
                 (block, GatherScratch::new(cin, geometry))
             },
             |(block, scratch), (tile, out)| {
-                convolve_block(out, tile * per_block, block, scratch, &input, false);
+                convolve_block(out, tile * per_block, block, Some(scratch), &input);
             },
         );
     } else {
         let mut block = Block::new(per_block.min(geometry.num_queries.max(1)), cin, cout, basis);
-        let mut scratch = GatherScratch::new(cin, geometry);
         for (chunk, out) in out.chunks_mut(block_len).enumerate() {
-            convolve_block(
-                out,
-                chunk * per_block,
-                &mut block,
-                &mut scratch,
-                &input,
-                true,
-            );
+            convolve_block(out, chunk * per_block, &mut block, None, &input);
         }
     }
     out
@@ -286,16 +273,15 @@ pub fn convolve(
 /// (a multiply-add per term and input channel), the GEMM of each part, the change back to the
 /// anchors and the weight transform.
 fn count_arithmetic(cin: usize, cout: usize, geometry: &ConvGeometry, basis: &IrrepBasis) {
-    let nonzero = geometry.influence.iter().filter(|&&w| w != 0.0).count();
     let p = geometry.num_queries;
-    let gather = 2.0 * nonzero as f64 * (NUM_ANCHORS * cin) as f64;
     let terms: usize = basis
         .parts
         .iter()
         .map(|part| part.terms.iter().map(Vec::len).sum::<usize>())
         .sum();
     let combine: usize = basis.combine.iter().map(Vec::len).sum();
-    let mut flops = gather + 2.0 * (terms * p * cin + combine * p * cout) as f64;
+    let mut flops =
+        gather_flops(cin, geometry) + 2.0 * (terms * p * cin + combine * p * cout) as f64;
     for part in &basis.parts {
         let n = part.multiplicity();
         crate::profile::gemm([p * part.dim, n * cin, cout], true, 1);
@@ -402,13 +388,12 @@ pub(super) fn convolve_backward(
     } else {
         Vec::new()
     };
-    let mut scratch = GatherScratch::new(cin, geometry);
     for start in (0..geometry.num_queries).step_by(per_chunk) {
         let count = per_chunk.min(geometry.num_queries - start);
         let g = &grad[start * NUM_ANCHORS * cout..][..count * NUM_ANCHORS * cout];
         part_gradients(&mut block.y, g, count, cout, basis);
         if let Some(d_theta) = &mut d_theta {
-            block_features(&mut block.z, start, count, &mut scratch, &input, true);
+            block_features(&mut block.z, start, count, None, &input);
             for (q, part) in basis.parts.iter().enumerate() {
                 let m = count * part.dim;
                 matmul_views(

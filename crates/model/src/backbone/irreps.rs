@@ -91,12 +91,16 @@ pub fn reference_basis() -> &'static IrrepBasis {
     BASIS.get_or_init(|| IrrepBasis::new(&WeightRows::reference()))
 }
 
+fn dot(x: &[f64], y: &[f64]) -> f64 {
+    x.iter().zip(y).map(|(a, b)| a * b).sum()
+}
+
 /// Adds to `basis` the Gram–Schmidt residual of `v` if it is independent of `basis`; returns
 /// whether it was.
 fn extend_orthonormal(basis: &mut Vec<Vec<f64>>, mut v: Vec<f64>) -> bool {
     for b in basis.iter() {
-        let dot: f64 = b.iter().zip(&v).map(|(x, y)| x * y).sum();
-        v.iter_mut().zip(b).for_each(|(x, y)| *x -= dot * y);
+        let along = dot(b, &v);
+        v.iter_mut().zip(b).for_each(|(x, y)| *x -= along * y);
     }
     let norm = v.iter().map(|x| x * x).sum::<f64>().sqrt();
     if norm < INDEPENDENCE_TOLERANCE {
@@ -135,24 +139,22 @@ impl IrrepBasis {
     pub fn new(rows: &WeightRows) -> Self {
         let map = |w: usize, u: &[f64; NUM_ANCHORS]| row_map(rows, w, u);
         let parts = anchor_parts().map(|u| {
-            let flat = |w: usize| -> Vec<f64> { u.iter().flat_map(|ui| map(w, ui)).collect() };
-            let mut chosen = Vec::new();
+            // U_ρ L_w of every row w, its rows of U one after the other.
+            let flat: Vec<Vec<f64>> = (0..rows.num_rows)
+                .map(|w| u.iter().flat_map(|ui| map(w, ui)).collect())
+                .collect();
             let mut orthonormal = Vec::new();
-            for w in 0..rows.num_rows {
-                if extend_orthonormal(&mut orthonormal, flat(w)) {
-                    chosen.push(w);
-                }
-            }
-            // T_ρ[:, w]: least squares of flat(w) in the chosen maps (exact by Schur's lemma).
+            let chosen: Vec<usize> = (0..rows.num_rows)
+                .filter(|&w| extend_orthonormal(&mut orthonormal, flat[w].clone()))
+                .collect();
+            // T_ρ[:, w]: least squares of flat[w] in the chosen maps (exact by Schur's lemma).
             let n = chosen.len();
-            let basis: Vec<Vec<f64>> = chosen.iter().map(|&w| flat(w)).collect();
-            let dot = |x: &[f64], y: &[f64]| -> f64 { x.iter().zip(y).map(|(a, b)| a * b).sum() };
-            let gram = DMatrix::from_fn(n, n, |i, j| dot(&basis[i], &basis[j]));
+            let basis: Vec<&[f64]> = chosen.iter().map(|&w| flat[w].as_slice()).collect();
+            let gram = DMatrix::from_fn(n, n, |i, j| dot(basis[i], basis[j]));
             let inverse = gram.try_inverse().expect("independent basis maps");
             let mut transform = vec![0.0; n * rows.num_rows];
-            for w in 0..rows.num_rows {
-                let target = flat(w);
-                let rhs = DVector::from_fn(n, |i, _| dot(&basis[i], &target));
+            for (w, target) in flat.iter().enumerate() {
+                let rhs = DVector::from_fn(n, |i, _| dot(basis[i], target));
                 let t = &inverse * rhs;
                 for m in 0..n {
                     transform[m * rows.num_rows + w] = t[m];
@@ -301,9 +303,8 @@ mod tests {
         let rows: Vec<&[f64; NUM_ANCHORS]> = parts.iter().flatten().collect();
         for (i, u) in rows.iter().enumerate() {
             for (j, v) in rows.iter().enumerate() {
-                let dot: f64 = u.iter().zip(v.iter()).map(|(a, b)| a * b).sum();
                 assert!(
-                    (dot - f64::from(u8::from(i == j))).abs() < 1e-12,
+                    (dot(*u, *v) - f64::from(u8::from(i == j))).abs() < 1e-12,
                     "rows {i}, {j}"
                 );
             }
@@ -318,16 +319,7 @@ mod tests {
                     for (a, &ga) in perm.iter().enumerate() {
                         moved[ga] = u[a];
                     }
-                    let inside: f64 = part
-                        .iter()
-                        .map(|v| {
-                            v.iter()
-                                .zip(&moved)
-                                .map(|(a, b)| a * b)
-                                .sum::<f64>()
-                                .powi(2)
-                        })
-                        .sum();
+                    let inside: f64 = part.iter().map(|v| dot(v, &moved).powi(2)).sum();
                     assert!((inside - 1.0).abs() < 1e-12, "rotation {g}");
                 }
             }
