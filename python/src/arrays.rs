@@ -7,7 +7,7 @@ use numpy::ndarray::Array2;
 use numpy::{PyArray2, PyReadonlyArrayDyn, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 use se3et::PointCloud;
-use se3et::registration::pipeline::matrix_rows;
+use se3et::registration::pose_rows::matrix_rows;
 
 use crate::errors::BindingError;
 use crate::runtime::compute;

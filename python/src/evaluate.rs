@@ -10,7 +10,8 @@ use se3et::cloud::CloudError;
 use se3et::network::LoadedNetwork;
 use se3et::registration::benchmark::{GroundTruthPair, read_pairs_csv};
 use se3et::registration::metrics::{INLIER_RADIUS_3DMATCH_M, inlier_ratio, rre_deg, rte_m};
-use se3et::registration::pipeline::{CorrespondencePoints, matrix_rows};
+use se3et::registration::pipeline::CorrespondencePoints;
+use se3et::registration::pose_rows::matrix_rows;
 
 use crate::errors::{InvalidInputError, classify, to_py_err};
 use crate::options::MethodOptions;

@@ -7,7 +7,7 @@ use pyo3::prelude::*;
 use se3et::PointCloud;
 use se3et::network::LoadedNetwork;
 use se3et::registration::mapping::{MapConfig, MapEdge, MapObserver, build_map, merged_map};
-use se3et::registration::pipeline::matrix_rows;
+use se3et::registration::pose_rows::matrix_rows;
 
 use crate::arrays::{cloud_from, points_to_array};
 use crate::errors::{BindingError, to_py_err};

@@ -129,7 +129,7 @@ pub(crate) fn column_sums(values: &[f32], cols: usize) -> Vec<f64> {
         })
 }
 
-/// `x · W + b` with `W: (in, out)` ([`crate::host::linear`]); backward: `dx = dy · Wᵀ`,
+/// `x · W + b` with `W: (in, out)` ([`crate::host::linear_rows`]); backward: `dx = dy · Wᵀ`,
 /// `dW = xᵀ · dy`, `db = Σ_rows dy`, each one parallel GEMM or reduction.
 #[derive(Debug)]
 struct LinearOp {
@@ -201,7 +201,7 @@ impl FusedOp<3> for LinearOp {
     }
 }
 
-/// [`crate::host::linear`] on the fused training path (callers check
+/// [`crate::layers::linear`] on the fused training path (callers check
 /// [`crate::host::trainable`]).
 ///
 /// # Shapes

@@ -155,23 +155,17 @@ pub(crate) fn matmul_views(
     );
 }
 
-/// Output floats per task of [`linear`]: a tile of rows whose output stays in cache while the
+/// Output floats per task of [`linear_fused`]: a tile of rows whose output stays in cache while the
 /// bias is written and the product added to it (256 KiB).
 const LINEAR_TILE_FLOATS: usize = 1 << 16;
 
-/// `layer(x)` over the last axis: on the fused path one GEMM per tile of rows onto the
-/// bias-initialised output (see [`LINEAR_TILE_FLOATS`]), on the fused training path the same
-/// with a hand-written backward ([`crate::backward`]), else burn's `Linear::forward`.
+/// `layer(x)` over the last axis on the fused path (callers check [`enabled`]; the dispatch is
+/// [`crate::layers::linear`]): one GEMM per tile of rows onto the bias-initialised output (see
+/// [`LINEAR_TILE_FLOATS`]).
 ///
 /// # Shapes
 /// `x`: `[..., in]` -> `[..., out]`.
-pub fn linear<const D: usize>(layer: &Linear, x: Tensor<D>) -> Tensor<D> {
-    if trainable(&x) {
-        return crate::backward::linear(layer, x);
-    }
-    if !enabled(&x) {
-        return layer.forward(x);
-    }
+pub(crate) fn linear_fused<const D: usize>(layer: &Linear, x: Tensor<D>) -> Tensor<D> {
     let device = x.device();
     let mut dims = x.dims();
     let [cin, cout] = layer.weight.dims();

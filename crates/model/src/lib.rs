@@ -18,6 +18,7 @@ mod backward;
 pub mod config;
 pub mod error;
 pub mod host;
+pub mod layers;
 pub mod loss;
 pub mod matching;
 pub mod profile;

@@ -210,7 +210,7 @@ fn linear_backward_matches_composed_and_finite_differences() {
         let mut layer = layer.clone();
         layer.weight = Param::from_tensor(t.get(1));
         layer.bias = Some(Param::from_tensor(t.get(2)));
-        host::linear(&layer, x).reshape([-1])
+        se3et_model::layers::linear(&layer, x).reshape([-1])
     };
     let case = Case {
         values: vec![random(30, 50), random(20, 51), random(4, 52)],

@@ -14,6 +14,7 @@ pub mod normals;
 pub mod pipeline;
 pub mod plausibility;
 pub mod pose_graph;
+pub mod pose_rows;
 pub mod ransac;
 pub mod refine;
 pub mod scale;

@@ -15,7 +15,7 @@
 use std::collections::BTreeMap;
 use std::time::Instant;
 
-use nalgebra::{Isometry3, Matrix4, Point3};
+use nalgebra::{Isometry3, Point3};
 use serde::{Deserialize, Serialize};
 
 use se3et_cloud::PointCloud;
@@ -37,7 +37,7 @@ use crate::scale::{AutoVoxelConfig, VoxelChoice, choose_voxel_size, measure_clou
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RegistrationResult {
     /// The estimate, `p_ref = ref_from_src · p_src`; serialised as 4 rows of 4.
-    #[serde(with = "isometry_rows")]
+    #[serde(with = "crate::pose_rows::isometry_rows")]
     pub ref_from_src: Isometry3<f64>,
     /// The method that produced it (`"fpfh"`, `"se3et"`).
     pub method: String,
@@ -225,30 +225,6 @@ impl CorrespondencePoints {
         let refs = nearest(ref_cloud, "ref cloud", &self.ref_points)?;
         let srcs = nearest(src_cloud, "src cloud", &self.src_points)?;
         Ok(refs.into_iter().zip(srcs).map(|(r, s)| [r, s]).collect())
-    }
-}
-
-/// Serde for an isometry as a row-major 4x4 `[[f64; 4]; 4]`.
-pub mod isometry_rows {
-    use nalgebra::{Isometry3, Matrix4};
-    use serde::{Deserialize, Deserializer, Serialize, Serializer, de::Error};
-
-    /// Writes the homogeneous matrix, one array per row.
-    ///
-    /// # Errors
-    /// Those of the serializer.
-    pub fn serialize<S: Serializer>(t: &Isometry3<f64>, s: S) -> Result<S::Ok, S::Error> {
-        super::matrix_rows(t).serialize(s)
-    }
-
-    /// Reads 4 rows of 4 and checks that they are a rigid transform.
-    ///
-    /// # Errors
-    /// When the matrix is not a rigid transform (see `se3et_geometry::se3::isometry_from_matrix`).
-    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Isometry3<f64>, D::Error> {
-        let rows = <[[f64; 4]; 4]>::deserialize(d)?;
-        let m = Matrix4::from_fn(|i, j| rows[i][j]);
-        se3et_geometry::se3::isometry_from_matrix(&m).map_err(D::Error::custom)
     }
 }
 
@@ -782,10 +758,4 @@ fn correspondence_inlier_ratio(
         })
         .count();
     inliers as f64 / pairs.len() as f64
-}
-
-/// A row-major 4x4 of an isometry.
-pub fn matrix_rows(t: &Isometry3<f64>) -> [[f64; 4]; 4] {
-    let m: Matrix4<f64> = t.to_homogeneous();
-    std::array::from_fn(|i| std::array::from_fn(|j| m[(i, j)]))
 }

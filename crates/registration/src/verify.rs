@@ -86,7 +86,7 @@ pub struct Hypothesis {
     /// Where it comes from: `fpfh`, `se3et/lgr`, `se3et/ransac-1000`, `joint`, ...
     pub source: String,
     /// The pose, `p_ref = ref_from_src · p_src`; serialised as 4 rows of 4.
-    #[serde(with = "crate::pipeline::isometry_rows")]
+    #[serde(with = "crate::pose_rows::isometry_rows")]
     pub ref_from_src: Isometry3<f64>,
     /// Whether `ref_from_src` was refined by ICP before it was scored.
     pub refined: bool,

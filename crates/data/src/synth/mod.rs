@@ -5,6 +5,7 @@
 //! work is collected in index order, so the output is identical for any thread count.
 
 pub mod indoor;
+mod indoor_config;
 pub mod outdoor;
 pub mod raycast;
 pub mod realism;
@@ -164,6 +165,11 @@ pub fn overlap_ratio(
     radius_m: f32,
 ) -> Result<f64> {
     Ok(OverlapIndex::new(ref_points, radius_m)?.share(src_points, ref_from_src, 1))
+}
+
+/// True for zero, negative and NaN values.
+pub(crate) fn not_positive(x: f64) -> bool {
+    x.is_nan() || x <= 0.0
 }
 
 /// A deterministic RNG for one `(seed, stream...)` address (SplitMix64 mixing of the parts).

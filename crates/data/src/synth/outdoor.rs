@@ -10,7 +10,7 @@ use rayon::prelude::*;
 use se3et_cloud::voxel::{VoxelMode, voxel_subsample_points};
 use serde::{Deserialize, Serialize};
 
-use super::indoor::not_positive;
+use super::not_positive;
 use super::raycast::{Primitive, Scene};
 use super::{SyntheticPair, SyntheticScene, overlap_ratio, sub_rng};
 use crate::error::{DataError, Result};

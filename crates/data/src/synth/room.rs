@@ -8,7 +8,7 @@ use nalgebra::{Point2, Point3, Rotation3, Vector2, Vector3};
 use rand::RngExt;
 use rand::rngs::StdRng;
 
-use super::indoor::IndoorConfig;
+use super::indoor_config::IndoorConfig;
 use super::raycast::{Primitive, Scene};
 use super::sub_rng;
 

@@ -173,7 +173,7 @@ impl UnaryBlockEpn {
     /// # Shapes
     /// `x`: `(N, A, Cin)` -> `(N, A, Cout)`.
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        let y = crate::host::linear(&self.mlp, x);
+        let y = crate::layers::linear(&self.mlp, x);
         if self.no_relu {
             self.norm.forward(y)
         } else {
@@ -443,7 +443,7 @@ impl UnaryBlock {
     /// `x`: `(N, Cin)` -> `(N, Cout)`.
     pub fn forward(&self, x: Tensor<2>) -> Tensor<2> {
         self.norm
-            .forward_invariant(crate::host::linear(&self.mlp, x), true)
+            .forward_invariant(crate::layers::linear(&self.mlp, x), true)
     }
 }
 
@@ -465,6 +465,6 @@ impl LastUnaryBlock {
     /// # Shapes
     /// `x`: `(N, Cin)` -> `(N, Cout)`.
     pub fn forward(&self, x: Tensor<2>) -> Tensor<2> {
-        crate::host::linear(&self.mlp, x)
+        crate::layers::linear(&self.mlp, x)
     }
 }

@@ -5,6 +5,8 @@ use burn::module::{Module, Param};
 use burn::tensor::{Bool, Device, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
+mod training;
+
 /// The masking value of the official code: masked scores and marginals are set to `-INF`.
 pub const INF: f32 = 1e12;
 
@@ -145,7 +147,7 @@ impl LearnableLogOptimalTransport {
         }
         if crate::host::trainable(&padded) {
             let rows = batch * (num_rows + 1);
-            let op = SinkhornOp {
+            let op = training::SinkhornOp {
                 shape,
                 num_iterations: self.num_iterations,
             };
@@ -191,7 +193,7 @@ fn sinkhorn_fused(
         });
 }
 
-/// The iterates of [`sinkhorn_entry`] computed in the scaling form (Cuturi 2013), in `f64`:
+/// The iterates of [`training::sinkhorn_entry`] computed in the scaling form (Cuturi 2013), in `f64`:
 /// with the row maxima `m_i` and `K = exp(z - m)` (at most 1, computed once),
 /// `u_i = log_mu_i - m_i - ln Σ_j K_ij e^{v_j}` and `v_j = log_nu_j - ln Σ_i K_ij e^{u_i + m_i}`
 /// are the log-domain updates exactly, with two matrix-vector products per iteration instead
@@ -281,12 +283,6 @@ fn log_sum_exp(values: impl Iterator<Item = f64> + Clone) -> f64 {
     max + values.map(|x| (x - max).exp()).sum::<f64>().ln()
 }
 
-/// Floats of one batch entry's potentials in [`sinkhorn_entry`]: `v_0 .. v_T`, then
-/// `u_1 .. u_T`.
-fn potentials_len(rows: usize, cols: usize, num_iterations: usize) -> usize {
-    (num_iterations + 1) * cols + num_iterations * rows
-}
-
 /// `z` transposed: `(rows, cols)` row-major in, `(cols, rows)` row-major out.
 fn transposed<T: Copy + Default>(z: &[T], rows: usize, cols: usize) -> Vec<T> {
     let mut z_t = vec![T::default(); rows * cols];
@@ -298,240 +294,9 @@ fn transposed<T: Copy + Default>(z: &[T], rows: usize, cols: usize) -> Vec<T> {
     z_t
 }
 
-/// The Sinkhorn iterations of one `(R, C)` matrix on a copy that stays in cache, with the
-/// composed path's max-shifted log-sum-exp; `z` becomes `z + u_T + v_T - norm`. Both updates
-/// run along the rows of `z` or of its transpose, element-wise over the other axis, so that
-/// they vectorise. Every iteration's potentials are left in `potentials` (zeroed on entry,
-/// [`potentials_len`] long), which the backward pass replays.
-fn sinkhorn_entry(
-    z: &mut [f32],
-    (log_mu, log_nu): (&[f32], &[f32]),
-    norm: f32,
-    cols: usize,
-    num_iterations: usize,
-    potentials: &mut [f32],
-) {
-    let rows = z.len() / cols;
-    let z_t = transposed(z, rows, cols);
-    let (vs, us) = potentials.split_at_mut((num_iterations + 1) * cols);
-    let mut scratch = (vec![0.0f32; rows.max(cols)], vec![0.0f32; rows.max(cols)]);
-    for t in 0..num_iterations {
-        let (v_done, v_next) = vs.split_at_mut((t + 1) * cols);
-        let u = &mut us[t * rows..][..rows];
-        log_marginal_update(u, log_mu, &z_t, &v_done[t * cols..], &mut scratch);
-        log_marginal_update(&mut v_next[..cols], log_nu, z, u, &mut scratch);
-    }
-    // u_T (0 without iterations) and v_T.
-    let u = num_iterations
-        .checked_sub(1)
-        .map(|t| &us[t * rows..][..rows]);
-    let v = &vs[num_iterations * cols..][..cols];
-    for (i, row) in z.chunks_exact_mut(cols).enumerate() {
-        let ui = u.map_or(0.0, |u| u[i]);
-        for (x, &vj) in row.iter_mut().zip(v) {
-            *x = *x + ui + vj - norm;
-        }
-    }
-}
-
-/// The Sinkhorn loop of [`LearnableLogOptimalTransport::forward`] as one autodiff node on the
-/// fused training path ([`crate::backward`]); inputs `(Z, log_mu, log_nu, norm)` with `Z` the
-/// padded, masked scores, batch entries stacked along the rows. Only `Z` gets a gradient (the
-/// marginals are constants of the masks).
-///
-/// Backward: the unrolled iterations in reverse, as autodiff would replay them. With
-/// `P_t = softmax_j(Z + v_{t-1})` (rows) and `Q_t = softmax_i(Z + u_t)` (columns), and adjoints
-/// `ū_T = Σ_j G`, `v̄_T = Σ_i G` of the output gradient `G`: for `t = T .. 1`,
-/// `dZ -= v̄_t ⊙ Q_t`, `ū_t -= Σ_j v̄_t Q_t`, then `dZ -= ū_t ⊙ P_t`, `v̄_{t-1} = -Σ_i ū_t P_t`;
-/// `dZ` starts at `G`.
-#[derive(Debug)]
-struct SinkhornOp {
-    /// `[B, R, C]` of the padded scores.
-    shape: [usize; 3],
-    num_iterations: usize,
-}
-
-impl crate::backward::FusedOp<4> for SinkhornOp {
-    /// `Z` and every batch entry's potentials.
-    type Saved = (Tensor<2>, std::sync::Arc<Vec<f32>>);
-
-    fn forward(&self, [z, log_mu, log_nu, norm]: [Tensor<2>; 4]) -> (Tensor<2>, Self::Saved) {
-        use crate::host::HostView;
-        use rayon::prelude::*;
-        let [batch, rows, cols] = self.shape;
-        let per_entry = potentials_len(rows, cols, self.num_iterations);
-        let (mu, nu, norm) = (
-            HostView::new(&log_mu),
-            HostView::new(&log_nu),
-            HostView::new(&norm),
-        );
-        let mut out = HostView::new(&z).values().to_vec();
-        let mut potentials = vec![0.0f32; batch * per_entry];
-        out.par_chunks_mut(rows * cols)
-            .zip(potentials.par_chunks_mut(per_entry))
-            .enumerate()
-            .for_each(|(b, (z, potentials))| {
-                let marginals = (
-                    &mu.values()[b * rows..][..rows],
-                    &nu.values()[b * cols..][..cols],
-                );
-                let norm = norm.values()[b];
-                sinkhorn_entry(z, marginals, norm, cols, self.num_iterations, potentials);
-            });
-        let out = crate::host::from_host(out, [batch * rows, cols], &z.device());
-        (out, (z, std::sync::Arc::new(potentials)))
-    }
-
-    fn backward(
-        self,
-        (z, potentials): Self::Saved,
-        grad: Tensor<2>,
-        [want_z, ..]: [bool; 4],
-    ) -> [Option<Tensor<2>>; 4] {
-        use crate::host::HostView;
-        use rayon::prelude::*;
-        if !want_z {
-            return [None, None, None, None];
-        }
-        let [batch, rows, cols] = self.shape;
-        let per_entry = potentials_len(rows, cols, self.num_iterations);
-        let z_values = HostView::new(&z);
-        let mut dz = HostView::new(&grad).values().to_vec();
-        dz.par_chunks_mut(rows * cols)
-            .zip(z_values.values().par_chunks(rows * cols))
-            .zip(potentials.par_chunks(per_entry))
-            .for_each(|((dz, z), potentials)| {
-                sinkhorn_entry_backward(dz, z, potentials, cols, self.num_iterations);
-            });
-        let dz = crate::host::from_host(dz, [batch * rows, cols], &grad.device());
-        [Some(dz), None, None, None]
-    }
-}
-
-/// The backward pass of [`sinkhorn_entry`] on one `(R, C)` matrix (see [`SinkhornOp`]): `dz`
-/// holds the output gradient on entry and the gradient of `z` on return.
-fn sinkhorn_entry_backward(
-    dz: &mut [f32],
-    z: &[f32],
-    potentials: &[f32],
-    cols: usize,
-    num_iterations: usize,
-) {
-    let rows = z.len() / cols;
-    let z_t = transposed(z, rows, cols);
-    let (vs, us) = potentials.split_at((num_iterations + 1) * cols);
-    let mut u_bar: Vec<f32> = dz.chunks_exact(cols).map(|row| row.iter().sum()).collect();
-    let mut v_bar = vec![0.0f32; cols];
-    for row in dz.chunks_exact(cols) {
-        v_bar.iter_mut().zip(row).for_each(|(s, &g)| *s += g);
-    }
-    // The column-softmax terms, accumulated transposed and added at the end.
-    let mut dz_t = vec![0.0f32; rows * cols];
-    let mut weights = vec![0.0f32; rows.max(cols)];
-    let mut next_v_bar = vec![0.0f32; cols];
-    for t in (0..num_iterations).rev() {
-        let u = &us[t * rows..][..rows];
-        let v_prev = &vs[t * cols..][..cols];
-        // v_{t+1} = log_nu - LSE_i(Z + u_{t+1}), along the rows of Zᵀ.
-        lse_update_backward((&z_t, u), &v_bar, (&mut dz_t, &mut u_bar), &mut weights);
-        // u_{t+1} = log_mu - LSE_j(Z + v_t), along the rows of Z.
-        next_v_bar.fill(0.0);
-        lse_update_backward(
-            (z, v_prev),
-            &u_bar,
-            (&mut *dz, &mut next_v_bar),
-            &mut weights,
-        );
-        std::mem::swap(&mut v_bar, &mut next_v_bar);
-        u_bar.fill(0.0);
-    }
-    for (i, row) in dz.chunks_exact_mut(cols).enumerate() {
-        for (j, d) in row.iter_mut().enumerate() {
-            *d += dz_t[j * rows + i];
-        }
-    }
-}
-
-/// The reverse of one potential update `out[i] = target[i] − LSE_k(matrix[i, k] + shift[k])`
-/// (rows of `matrix` as long as `shift`): with `out_bar` the adjoint of `out`, adds
-/// `−out_bar[i] · softmax_k(matrix[i] + shift)` to row `i` of `d_matrix` and its column sums to
-/// `shift_bar`.
-fn lse_update_backward(
-    (matrix, shift): (&[f32], &[f32]),
-    out_bar: &[f32],
-    (d_matrix, shift_bar): (&mut [f32], &mut [f32]),
-    weights: &mut [f32],
-) {
-    let n = shift.len();
-    let weights = &mut weights[..n];
-    for ((row, d_row), &bar) in matrix
-        .chunks_exact(n)
-        .zip(d_matrix.chunks_exact_mut(n))
-        .zip(out_bar)
-    {
-        let scale = bar / softmax_weights(row, shift, weights);
-        for ((d, sb), &w) in d_row
-            .iter_mut()
-            .zip(shift_bar.iter_mut())
-            .zip(weights.iter())
-        {
-            let g = scale * w;
-            *d -= g;
-            *sb -= g;
-        }
-    }
-}
-
-/// `weights = exp(x + shift - max)` and returns their sum (the softmax of `x + shift` is
-/// `weights / sum`), shifted by the maximum as the forward's log-sum-exp.
-fn softmax_weights(x: &[f32], shift: &[f32], weights: &mut [f32]) -> f32 {
-    let max = x
-        .iter()
-        .zip(shift)
-        .fold(f32::NEG_INFINITY, |m, (&a, &b)| m.max(a + b));
-    let mut sum = 0.0;
-    for ((w, &a), &b) in weights.iter_mut().zip(x).zip(shift) {
-        *w = crate::host::exp(a + b - max);
-        sum += *w;
-    }
-    sum
-}
-
-/// `out[i] = target[i] − log Σ_k exp(matrix[k, i] + shift[k])`, with the log-sum-exp shifted
-/// by its maximum; `matrix` is `(len(shift), len(out))` row-major.
-fn log_marginal_update(
-    out: &mut [f32],
-    target: &[f32],
-    matrix: &[f32],
-    shift: &[f32],
-    (maxes, sums): &mut (Vec<f32>, Vec<f32>),
-) {
-    let n = out.len();
-    let (maxes, sums) = (&mut maxes[..n], &mut sums[..n]);
-    maxes.fill(f32::NEG_INFINITY);
-    for (row, &s) in matrix.chunks_exact(n).zip(shift) {
-        for (m, &x) in maxes.iter_mut().zip(row) {
-            *m = m.max(x + s);
-        }
-    }
-    sums.fill(0.0);
-    for (row, &s) in matrix.chunks_exact(n).zip(shift) {
-        for ((sum, &x), &m) in sums.iter_mut().zip(row).zip(maxes.iter()) {
-            *sum += crate::host::exp(x + s - m);
-        }
-    }
-    for (((o, &t), &sum), &m) in out
-        .iter_mut()
-        .zip(target)
-        .zip(sums.iter())
-        .zip(maxes.iter())
-    {
-        *o = t - (sum.ln() + m);
-    }
-}
-
 #[cfg(test)]
 mod tests {
+    use super::training::{potentials_len, sinkhorn_entry};
     use super::*;
     use crate::test_util::{Fixture, assert_close_slice, tensor_values};
 

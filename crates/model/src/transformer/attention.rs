@@ -21,7 +21,8 @@
 //! `proj_p(E)` and `proj_eq(EQ)` of the official code are never materialised:
 //! `q·(W e + b) = (Wᵀq)·e + q·b`.
 
-use crate::host::{linear, softmax_last};
+use crate::host::softmax_last;
+use crate::layers::linear;
 use crate::profile::matmul;
 use burn::module::Module;
 use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};

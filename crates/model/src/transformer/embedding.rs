@@ -13,7 +13,7 @@
 //! gradients too); the diagonal distance is an exact 0 (the official float32 `x² − 2xy + y²`
 //! leaves the square root of rounding noise there, ~1e-3).
 
-use crate::host::linear;
+use crate::layers::linear;
 use burn::module::Module;
 use burn::nn::{Linear, LinearConfig};
 use burn::tensor::{Device, Int, Tensor, TensorData};

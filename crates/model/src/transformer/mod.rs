@@ -17,7 +17,7 @@ pub mod attention;
 pub mod embedding;
 mod rpe_training;
 
-use crate::host::linear;
+use crate::layers::linear;
 use crate::profile::span;
 use burn::module::Module;
 use burn::nn::{Linear, LinearConfig};

@@ -24,7 +24,7 @@ use se3et::registration::benchmark::{
 use se3et::registration::metrics::{
     INLIER_RADIUS_3DMATCH_M, covariance_error, inlier_ratio, rre_deg, rte_m,
 };
-use se3et::registration::pipeline::matrix_rows;
+use se3et::registration::pose_rows::matrix_rows;
 use se3et::{PointCloud, PoseChoice, fragment_path, load_fragment, trial_seed};
 
 use super::eval_table::{csv_text, markdown_table};

@@ -13,7 +13,7 @@ use se3et::PointCloud;
 use se3et::registration::mapping::{
     MapConfig, MapEdge, MapObserver, SequenceMap, build_map, merged_map, placed_within,
 };
-use se3et::registration::pipeline::matrix_rows;
+use se3et::registration::pose_rows::matrix_rows;
 
 use super::register::{MethodArgs, Prepared, read_cloud};
 

@@ -484,7 +484,7 @@ pub fn report(
 ) -> anyhow::Result<()> {
     let mut out = std::io::stdout().lock();
     writeln!(out, "ref_from_src (p_ref = T p_src):")?;
-    for row in se3et::registration::pipeline::matrix_rows(&result.ref_from_src) {
+    for row in se3et::registration::pose_rows::matrix_rows(&result.ref_from_src) {
         writeln!(
             out,
             "{:>14.9} {:>14.9} {:>14.9} {:>14.9}",

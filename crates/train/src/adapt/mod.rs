@@ -180,7 +180,7 @@ impl PseudoLabel {
         source: String,
     ) -> Self {
         Self {
-            ref_from_src: se3et_registration::pipeline::matrix_rows(ref_from_src),
+            ref_from_src: se3et_registration::pose_rows::matrix_rows(ref_from_src),
             reliable,
             score,
             overlap,
