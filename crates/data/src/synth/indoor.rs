@@ -20,6 +20,7 @@ use super::realism::local_planes;
 pub use super::room::Room;
 use super::{
     OVERLAP_RADIUS_3DMATCH_M, SyntheticScene, THREEDLOMATCH_MIN_OVERLAP, measure_pairs, sub_rng,
+    uniform,
 };
 use crate::error::{DataError, Result};
 
@@ -93,10 +94,6 @@ impl SensorDraw {
             ),
         }
     }
-}
-
-fn uniform(rng: &mut StdRng, lo: f64, hi: f64) -> f64 {
-    lo + (hi - lo) * rng.random::<f64>()
 }
 
 /// `world_from_camera` for a camera at `position` looking along yaw/pitch (OpenCV axes: x right,

@@ -4,6 +4,9 @@
 //! Every random draw comes from an RNG seeded by `(seed, scene, fragment, frame)`, and parallel
 //! work is collected in index order, so the output is identical for any thread count.
 
+mod clutter;
+mod frame;
+mod furniture;
 pub mod indoor;
 mod indoor_config;
 pub mod outdoor;
@@ -16,8 +19,8 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use nalgebra::Isometry3;
-use rand::SeedableRng;
 use rand::rngs::StdRng;
+use rand::{RngExt, SeedableRng};
 use rayon::prelude::*;
 use se3et_cloud::neighbors::squared_distance;
 use se3et_geometry::se3;
@@ -165,6 +168,16 @@ pub fn overlap_ratio(
     radius_m: f32,
 ) -> Result<f64> {
     Ok(OverlapIndex::new(ref_points, radius_m)?.share(src_points, ref_from_src, 1))
+}
+
+/// A draw uniform on `[lo, hi)`.
+pub(crate) fn uniform(rng: &mut StdRng, lo: f64, hi: f64) -> f64 {
+    lo + (hi - lo) * rng.random::<f64>()
+}
+
+/// True with probability `p`.
+pub(crate) fn chance(rng: &mut StdRng, p: f64) -> bool {
+    rng.random::<f64>() < p
 }
 
 /// True for zero, negative and NaN values.

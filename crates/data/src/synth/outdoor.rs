@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 
 use super::not_positive;
 use super::raycast::{Primitive, Scene};
-use super::{SyntheticPair, SyntheticScene, overlap_ratio, sub_rng};
+use super::{SyntheticPair, SyntheticScene, overlap_ratio, sub_rng, uniform};
 use crate::error::{DataError, Result};
 
 /// Settings of the outdoor generator (metres, degrees where suffixed).
@@ -119,10 +119,6 @@ impl OutdoorConfig {
         }
         Ok(())
     }
-}
-
-fn uniform(rng: &mut StdRng, lo: f64, hi: f64) -> f64 {
-    lo + (hi - lo) * rng.random::<f64>()
 }
 
 /// Builds the street: ground, facades on both sides, parked cars, poles, vegetation clumps.
