@@ -50,10 +50,8 @@ fn steps(backbone: &E2pn, input: &BackboneInput, runs: usize) -> (f64, f64, f64)
 }
 
 fn main() {
-    let runs = std::env::args()
-        .skip_while(|a| a != "--runs")
-        .nth(1)
-        .map_or(3, |r| r.parse().expect("--runs takes a count"));
+    let args: Vec<String> = std::env::args().collect();
+    let runs = common::flag(&args, "--runs", 3);
     let device = Device::flex();
     for points in [4000, 8000] {
         let pyramid = build_pyramid(

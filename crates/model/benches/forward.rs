@@ -18,12 +18,7 @@ use common::{demo_points, median, peak_rss_mib, reset_peak_rss};
 
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
-    let runs = args
-        .iter()
-        .position(|a| a == "--runs")
-        .and_then(|i| args.get(i + 1))
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(3usize);
+    let runs = common::flag(&args, "--runs", 3);
     let wanted: Vec<&str> = args
         .iter()
         .map(String::as_str)

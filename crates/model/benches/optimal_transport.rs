@@ -95,11 +95,7 @@ fn time(runs: usize, mut f: impl FnMut()) -> f64 {
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
-    let runs = args
-        .iter()
-        .position(|a| a == "--runs")
-        .and_then(|i| args.get(i + 1))
-        .map_or(5, |r| r.parse().expect("--runs takes a count"));
+    let runs = common::flag(&args, "--runs", 5);
     let inputs = inputs();
     let config = OptimalTransportConfig {
         num_iterations: 100,

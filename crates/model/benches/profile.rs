@@ -17,18 +17,10 @@ use se3et_model::profile::{Gemm, Profile, profiled};
 use se3et_model::se3et::{Se3et, Se3etInput};
 
 mod common;
-use common::{demo_points, median, peak_rss_mib, reset_peak_rss};
+use common::{demo_points, flag, median, peak_rss_mib, reset_peak_rss};
 
 /// Timed repetitions of each matrix product alone (the fastest counts).
 const GEMM_REPEATS: usize = 3;
-
-fn flag(args: &[String], name: &str, default: usize) -> usize {
-    args.iter()
-        .position(|a| a == name)
-        .and_then(|i| args.get(i + 1))
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(default)
-}
 
 /// The instruction sets the kernels run with on this CPU.
 fn kernels() -> String {

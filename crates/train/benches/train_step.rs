@@ -147,11 +147,7 @@ fn demo_pair() -> TrainingPair {
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
-    let runs = args
-        .iter()
-        .position(|a| a == "--runs")
-        .and_then(|i| args.get(i + 1))
-        .map_or(3, |r| r.parse().expect("--runs takes a count"));
+    let runs = common::flag(&args, "--runs", 3);
     let composed = !args.iter().any(|a| a == "--no-composed");
     let device = Device::flex();
     let autodiff = device.clone().autodiff();
