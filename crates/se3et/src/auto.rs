@@ -14,7 +14,8 @@
 //!    pose can be supported by a few correct matches of each method where neither alone has
 //!    enough.
 //! 4. Each hypothesis refined by point-to-plane ICP on the FPFH clouds, coarse then fine.
-//! 5. Each refined hypothesis verified; the plausible ones rank first, then the highest score wins.
+//! 5. Each refined hypothesis verified; the plausible ones rank first, among them those that at
+//!    least `min_agreeing` hypotheses agree on, then the highest score wins.
 //! 6. `reliable`: the winner passes the plausibility checks, and both methods found it (a
 //!    hypothesis of FPFH and one of the network agree with it) or it scores at least
 //!    `min_reliable_score`.
@@ -59,6 +60,11 @@ pub struct AutoConfig {
     pub agreement_deg: f64,
     /// ... and their translations by less than this, in voxels. Default 2.
     pub agreement_voxels: f64,
+    /// A plausible hypothesis that at least this many hypotheses agree on (itself included, at
+    /// the tolerance above) ranks before a plausible one that fewer agree on, whatever their
+    /// scores. Default 3 (of the five: FPFH, the network's three estimators and the joint
+    /// RANSAC); 0 turns it off.
+    pub min_agreeing: usize,
     /// Lowest verification score of a reliable answer that only one method found. Default 0.6.
     pub min_reliable_score: f64,
 }
@@ -90,6 +96,7 @@ impl Default for AutoConfig {
             verify: VerifyConfig::default(),
             agreement_deg: 5.0,
             agreement_voxels: 2.0,
+            min_agreeing: 3,
             min_reliable_score: 0.6,
         }
     }
@@ -409,18 +416,27 @@ pub(crate) fn refine_and_verify(
             .map(|j| hypotheses[j].source.clone())
             .collect();
     }
-    // Plausible hypotheses first, then the highest score; the earliest on ties (FPFH first,
-    // then the network's in order).
-    let rank = |h: &Hypothesis| (h.score.plausibility.passed(), h.score.score);
-    let best = (0..hypotheses.len())
-        .rev()
-        .max_by(|&a, &b| {
-            let (pa, sa) = rank(&hypotheses[a]);
-            let (pb, sb) = rank(&hypotheses[b]);
-            pa.cmp(&pb).then(sa.total_cmp(&sb))
-        })
-        .context("auto: no hypothesis")?;
+    let best = best_hypothesis(&hypotheses, config.min_agreeing).context("auto: no hypothesis")?;
     Ok((hypotheses, best))
+}
+
+/// Step 5's ranking: plausible hypotheses first; among them, those that at least
+/// `min_agreeing` hypotheses agree on (the hypothesis and its `support`); then the highest
+/// score; the earliest on ties (FPFH first, then the network's in order).
+fn best_hypothesis(hypotheses: &[Hypothesis], min_agreeing: usize) -> Option<usize> {
+    let rank = |h: &Hypothesis| {
+        let plausible = h.score.plausibility.passed();
+        (
+            plausible,
+            plausible && 1 + h.support.len() >= min_agreeing,
+            h.score.score,
+        )
+    };
+    (0..hypotheses.len()).rev().max_by(|&a, &b| {
+        let (pa, ca, sa) = rank(&hypotheses[a]);
+        let (pb, cb, sb) = rank(&hypotheses[b]);
+        pa.cmp(&pb).then(ca.cmp(&cb)).then(sa.total_cmp(&sb))
+    })
 }
 
 /// The share of `correspondences` that `ref_from_src` maps within `threshold` metres.
@@ -440,4 +456,73 @@ pub(crate) fn agreeing_share(
         })
         .count();
     agree as f64 / correspondences.ref_points.len().max(1) as f64
+}
+
+#[cfg(test)]
+mod tests {
+    use se3et_registration::plausibility::Plausibility;
+    use se3et_registration::verify::HypothesisScore;
+
+    use super::*;
+
+    fn hypothesis(source: &str, score: f64, plausible: bool, support: &[&str]) -> Hypothesis {
+        Hypothesis {
+            source: source.into(),
+            ref_from_src: Isometry3::identity(),
+            refined: true,
+            score: HypothesisScore {
+                score,
+                overlap: [0.0; 3],
+                normal_fit: score,
+                plausibility: Plausibility {
+                    spacing_m: 0.01,
+                    threshold_m: 0.03,
+                    num_sampled: 100,
+                    num_inliers: 50,
+                    fitness: 0.5,
+                    inlier_rmse_m: 0.01,
+                    coverage: 0.8,
+                    thickness: [0.5, 0.2],
+                    failures: if plausible {
+                        Vec::new()
+                    } else {
+                        vec!["coverage".into()]
+                    },
+                },
+            },
+            support: support.iter().map(|s| (*s).into()).collect(),
+            chosen: false,
+        }
+    }
+
+    #[test]
+    fn agreement_ranks_before_score_among_plausible_hypotheses_only() {
+        let net = ["se3et/lgr", "se3et/ransac-1000", "joint"];
+        let hypotheses = vec![
+            hypothesis("fpfh", 0.9, true, &[]),
+            hypothesis("se3et/lgr", 0.5, true, &net[1..]),
+            hypothesis("se3et/ransac-1000", 0.5, true, &[net[0], net[2]]),
+            hypothesis("joint", 0.5, true, &net[..2]),
+        ];
+        // Three agree on the network's pose: it wins over a lone higher score; the earliest of
+        // the tied ones.
+        assert_eq!(best_hypothesis(&hypotheses, 3), Some(1));
+        // Without the rule, or when more must agree than do, the score decides.
+        assert_eq!(best_hypothesis(&hypotheses, 0), Some(0));
+        assert_eq!(best_hypothesis(&hypotheses, 4), Some(0));
+        // Agreement does not make an implausible hypothesis rank first.
+        let mut implausible = hypotheses.clone();
+        for h in &mut implausible[1..] {
+            h.score.plausibility.failures.push("rmse".into());
+        }
+        assert_eq!(best_hypothesis(&implausible, 3), Some(0));
+        // With none plausible, the score decides.
+        implausible[0]
+            .score
+            .plausibility
+            .failures
+            .push("rmse".into());
+        assert_eq!(best_hypothesis(&implausible, 3), Some(0));
+        assert_eq!(best_hypothesis(&[], 3), None);
+    }
 }

@@ -31,7 +31,8 @@ fn success(pose: &nalgebra::Isometry3<f64>, gt: &nalgebra::Isometry3<f64>) -> bo
 }
 
 /// The record of an outcome: one hypothesis per source, exactly one chosen, the chosen one the
-/// answer and the highest-scoring of the plausible ones (of all, when none is plausible).
+/// answer and the highest-scoring of the plausible ones that `min_agreeing` hypotheses agree on
+/// (of the plausible ones, when none has that many; of all, when none is plausible).
 fn check_record(outcome: &AutoOutcome, config: &AutoConfig) {
     let result = &outcome.result;
     let sources: Vec<&str> = result
@@ -51,10 +52,18 @@ fn check_record(outcome: &AutoOutcome, config: &AutoConfig) {
         .iter()
         .any(|h| h.score.plausibility.passed());
     assert_eq!(chosen[0].score.plausibility.passed(), any_plausible);
+    let agreed = |h: &se3et::registration::verify::Hypothesis| {
+        any_plausible && 1 + h.support.len() >= config.min_agreeing
+    };
+    let any_agreed = result
+        .hypotheses
+        .iter()
+        .any(|h| h.score.plausibility.passed() && agreed(h));
+    assert_eq!(agreed(chosen[0]), any_agreed);
     let best = result
         .hypotheses
         .iter()
-        .filter(|h| h.score.plausibility.passed() == any_plausible)
+        .filter(|h| h.score.plausibility.passed() == any_plausible && agreed(h) == any_agreed)
         .map(|h| h.score.score)
         .fold(f64::NEG_INFINITY, f64::max);
     assert_eq!(chosen[0].score.score, best);
