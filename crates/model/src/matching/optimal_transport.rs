@@ -208,25 +208,15 @@ fn sinkhorn_scaling_entry(
     num_iterations: usize,
 ) {
     let rows = z.len() / cols;
-    let maxima: Vec<f64> = z
-        .chunks_exact(cols)
-        .map(|row| f64::from(row.iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x))))
-        .collect();
-    let mut kernel = vec![0.0f64; rows * cols];
-    for ((k_row, z_row), &m) in kernel
-        .chunks_exact_mut(cols)
-        .zip(z.chunks_exact(cols))
-        .zip(&maxima)
-    {
-        for (k, &x) in k_row.iter_mut().zip(z_row) {
-            *k = (f64::from(x) - m).exp();
-        }
-    }
+    let ScalingKernel {
+        maxima,
+        kernel,
+        kernel_t,
+    } = ScalingKernel::new(z, cols);
     // Columns masked in every row (their entries all -INF).
     let masked_cols: Vec<bool> = (0..cols)
         .map(|j| (0..rows).all(|i| z[i * cols + j] <= -INF / 2.0))
         .collect();
-    let kernel_t = transposed(&kernel, rows, cols);
     let (mut u, mut v) = (vec![0.0f64; rows], vec![0.0f64; cols]);
     let (mut scaled_u, mut exp_v) = (vec![0.0f64; rows], vec![1.0f64; cols]);
     let (mut row_sums, mut col_sums) = (vec![0.0f64; rows], vec![0.0f64; cols]);
@@ -273,6 +263,35 @@ fn sinkhorn_scaling_entry(
     for (row, &ui) in z.chunks_exact_mut(cols).zip(&u) {
         for (x, &vj) in row.iter_mut().zip(&v) {
             *x = (f64::from(*x) + ui + vj - f64::from(norm)) as f32;
+        }
+    }
+}
+
+/// The scaling form's kernel of one `(R, C)` matrix `z`, in `f64`: the row maxima `m_i`,
+/// `K = exp(z - m)` (at most 1) and `Kᵀ`, so that sums along either axis run over contiguous
+/// rows. The forward iterations and the training backward both use it.
+struct ScalingKernel {
+    maxima: Vec<f64>,
+    kernel: Vec<f64>,
+    kernel_t: Vec<f64>,
+}
+
+impl ScalingKernel {
+    fn new(z: &[f32], cols: usize) -> Self {
+        let maxima: Vec<f64> = z
+            .chunks_exact(cols)
+            .map(|row| f64::from(row.iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x))))
+            .collect();
+        let kernel: Vec<f64> = z
+            .chunks_exact(cols)
+            .zip(&maxima)
+            .flat_map(|(row, &m)| row.iter().map(move |&x| (f64::from(x) - m).exp()))
+            .collect();
+        let kernel_t = transposed(&kernel, maxima.len(), cols);
+        Self {
+            maxima,
+            kernel,
+            kernel_t,
         }
     }
 }

@@ -4,7 +4,7 @@
 
 use burn::prelude::*;
 
-use super::{INF, transposed};
+use super::{INF, ScalingKernel, transposed};
 
 /// Floats of one batch entry's potentials in [`sinkhorn_entry`]: `v_0 .. v_T`, then
 /// `u_1 .. u_T`.
@@ -153,16 +153,11 @@ fn sinkhorn_entry_backward(
 ) {
     let (rows, cols) = (log_mu.len(), log_nu.len());
     let valid = |marginal: f32| marginal > -INF / 2.0;
-    let maxima: Vec<f64> = z
-        .chunks_exact(cols)
-        .map(|row| f64::from(row.iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x))))
-        .collect();
-    let kernel: Vec<f64> = z
-        .chunks_exact(cols)
-        .zip(&maxima)
-        .flat_map(|(row, &m)| row.iter().map(move |&x| (f64::from(x) - m).exp()))
-        .collect();
-    let kernel_t = transposed(&kernel, rows, cols);
+    let ScalingKernel {
+        maxima,
+        kernel,
+        kernel_t,
+    } = ScalingKernel::new(z, cols);
     let (vs, us) = potentials.split_at((num_iterations + 1) * cols);
     let mut u_bar: Vec<f64> = dz
         .chunks_exact(cols)
