@@ -27,12 +27,17 @@ pub fn reset_peak_rss() {
 }
 
 /// The count after `name` on the command line (`--runs 3`), else `default`.
+///
+/// # Panics
+/// If `name` is followed by something other than a count.
 pub fn flag(args: &[String], name: &str, default: usize) -> usize {
     args.iter()
         .position(|a| a == name)
         .and_then(|i| args.get(i + 1))
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(default)
+        .map_or(default, |v| {
+            v.parse()
+                .unwrap_or_else(|_| panic!("{name} takes a count, got {v:?}"))
+        })
 }
 
 /// The median of `v` (the upper one for an even count).
