@@ -30,8 +30,8 @@ use burn::tensor::activation::{relu, softplus};
 use burn::tensor::{Device, Tensor, TensorData};
 
 use super::anchors::AnchorTables;
+use super::config::{BlockKind, PositiveMap};
 use super::rpe_training::RpeAttentionOp;
-use super::{BlockKind, PositiveMap};
 
 /// The FFN `LN(x + squeeze(ReLU(expand(x))))` with a 2× hidden width (official `AttentionOutput`).
 #[derive(Module, Debug)]
