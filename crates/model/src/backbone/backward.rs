@@ -140,7 +140,7 @@ fn gather(out: &mut [f32], x: &[f32], cin: usize, geometry: &ConvGeometry, start
     out.par_chunks_mut(host::QUERIES_PER_TASK * width)
         .enumerate()
         .for_each_init(
-            || vec![(0, 0, 0.0); NUM_KERNEL_POINTS * geometry.num_neighbors],
+            || host::gather_scratch(geometry),
             |nonzero, (task, block)| {
                 for (i, f) in block.chunks_mut(width).enumerate() {
                     let p = start + task * host::QUERIES_PER_TASK + i;

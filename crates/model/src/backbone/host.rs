@@ -23,37 +23,93 @@ pub const GROUP_NORM_EPS: f64 = 1e-5;
 /// result does not depend on the thread count.
 const ROWS_PER_PARTIAL: usize = 4096;
 
+/// Columns of the gathered features summed per sweep over the kernel points: the neighbours'
+/// rows of that many columns (about 20 KB) stay in L1 while every kernel point reads them.
+const GATHER_COLUMNS: usize = 128;
+
+/// Scratch of [`query_gather`] for one thread: the non-zero influences of one query.
+pub(super) fn gather_scratch(geometry: &ConvGeometry) -> Vec<(usize, f32)> {
+    vec![(0, 0.0); NUM_KERNEL_POINTS * geometry.num_neighbors]
+}
+
 /// The gathered, influence-weighted features `F[p, k, a, c] = Σ_j h[p, k, j] x[nb[p, j], a, c]`
 /// (`(15, 6, Cin)`) of query `p` (sentinel neighbours contribute nothing); `nonzero` is
-/// scratch for `15 · n` entries.
+/// [`gather_scratch`]. Each sum runs over `j` in order ([`sum_rows`]).
 pub(super) fn query_gather(
     gathered: &mut [f32],
     p: usize,
     x: &[f32],
     cin: usize,
     geometry: &ConvGeometry,
-    nonzero: &mut [(usize, usize, f32)],
+    nonzero: &mut [(usize, f32)],
 ) {
     let (n, width) = (geometry.num_neighbors, NUM_ANCHORS * cin);
     let h = &geometry.influence[p * NUM_KERNEL_POINTS * n..][..NUM_KERNEL_POINTS * n];
-    // Compact the ~30 % non-zero influences without branching on each one.
+    let neighbors = &geometry.neighbors[p * n..(p + 1) * n];
+    // The ~30 % non-zero influences of each kernel point, compacted without branching on each.
+    let mut ends = [0usize; NUM_KERNEL_POINTS];
     let mut count = 0;
-    for (j, &s) in geometry.neighbors[p * n..(p + 1) * n].iter().enumerate() {
-        for k in 0..NUM_KERNEL_POINTS {
-            let w = h[k * n + j];
-            nonzero[count] = (s, k, w);
+    for (end, h) in ends.iter_mut().zip(h.chunks_exact(n)) {
+        for (&s, &w) in neighbors.iter().zip(h) {
+            // Sentinel neighbours have zero influence, so a kept s is a support point.
+            nonzero[count] = (s, w);
             count += usize::from(w != 0.0);
         }
+        *end = count;
     }
-    gathered.fill(0.0);
-    for &(s, k, w) in &nonzero[..count] {
-        // Sentinel neighbours have zero influence, so s is a support point.
-        let xs = &x[s * width..(s + 1) * width];
-        gathered[k * width..(k + 1) * width]
-            .iter_mut()
-            .zip(xs)
-            .for_each(|(o, &v)| *o += w * v);
+    for column in (0..width).step_by(GATHER_COLUMNS) {
+        let columns = GATHER_COLUMNS.min(width - column);
+        let mut first = 0;
+        for (k, &end) in ends.iter().enumerate() {
+            let out = &mut gathered[k * width + column..][..columns];
+            sum_rows(out, &nonzero[first..end], x, width, column);
+            first = end;
+        }
     }
+}
+
+/// `out[i] = Σ w · x[s · width + column + i]` over the `terms` `(s, w)`, in their order (so the
+/// bytes do not depend on the blocking), each block of columns summed in registers: one load
+/// per term and vector instead of the load, load and store of an in-place update.
+pub(super) fn sum_rows(
+    out: &mut [f32],
+    terms: &[(usize, f32)],
+    x: &[f32],
+    width: usize,
+    column: usize,
+) {
+    let mut done = sum_blocks::<64>(out, terms, x, width, column, 0);
+    done = sum_blocks::<16>(out, terms, x, width, column, done);
+    let rest = &mut out[done..];
+    rest.fill(0.0);
+    for &(s, w) in terms {
+        let xs = &x[s * width + column + done..][..rest.len()];
+        rest.iter_mut().zip(xs).for_each(|(o, &v)| *o += w * v);
+    }
+}
+
+/// [`sum_rows`] on the whole blocks of `B` columns from `done`; returns where they end.
+#[inline(always)]
+fn sum_blocks<const B: usize>(
+    out: &mut [f32],
+    terms: &[(usize, f32)],
+    x: &[f32],
+    width: usize,
+    column: usize,
+    mut done: usize,
+) -> usize {
+    while done + B <= out.len() {
+        let mut sum = [0.0f32; B];
+        for &(s, w) in terms {
+            let xs: &[f32; B] = x[s * width + column + done..][..B]
+                .try_into()
+                .expect("a block of B columns");
+            sum.iter_mut().zip(xs).for_each(|(o, &v)| *o += w * v);
+        }
+        out[done..done + B].copy_from_slice(&sum);
+        done += B;
+    }
+    done
 }
 
 /// The convolution for very few input channels, where the irrep features cost more than they
@@ -78,7 +134,7 @@ pub fn convolve_expanded(
         .for_each_init(
             || {
                 let gathered = vec![0.0f32; queries_per_tile * depth];
-                let nonzero = vec![(0, 0, 0.0); NUM_KERNEL_POINTS * geometry.num_neighbors];
+                let nonzero = gather_scratch(geometry);
                 (gathered, nonzero)
             },
             |(gathered, nonzero), (tile, out)| {
@@ -352,6 +408,31 @@ mod tests {
 
     use super::super::geometry::NeighborIndices;
     use super::*;
+
+    #[test]
+    fn sum_rows_gives_the_bytes_of_the_plain_sum_at_every_blocking() {
+        // Widths below, between and across the 64- and 16-column blocks, at an offset column.
+        let rows = 9usize;
+        for (width, column, columns) in [(6, 0, 6), (48, 0, 48), (200, 8, 150), (400, 3, 397)] {
+            let draws = crate::test_util::uniform_values(rows * width + rows, 99 + width as u64);
+            let x: Vec<f32> = draws[..rows * width].iter().map(|&v| v as f32).collect();
+            let terms: Vec<(usize, f32)> = [7usize, 0, 3, 3, 8]
+                .iter()
+                .zip(&draws[rows * width..])
+                .map(|(&s, &w)| (s, w as f32))
+                .collect();
+            let mut got = vec![f32::NAN; columns];
+            sum_rows(&mut got, &terms, &x, width, column);
+            let mut expected = vec![0.0f32; columns];
+            for &(s, w) in &terms {
+                for (i, o) in expected.iter_mut().enumerate() {
+                    *o += w * x[s * width + column + i];
+                }
+            }
+            let same = got.iter().zip(&expected).all(|(a, b)| a.to_bits() == b.to_bits());
+            assert!(same, "width {width}: {got:?} against {expected:?}");
+        }
+    }
 
     #[test]
     fn max_pool_values_are_the_maxima_of_max_pool() {

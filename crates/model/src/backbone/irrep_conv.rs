@@ -8,9 +8,12 @@ use faer::{MatMut, MatRef};
 use rayon::prelude::*;
 
 use super::geometry::ConvGeometry;
-use super::host::{CHUNK_FLOATS, Chunk, TransposedNeighbors, gather_flops, query_gather, scatter};
+use super::host::{
+    CHUNK_FLOATS, Chunk, TransposedNeighbors, gather_flops, gather_scratch, query_gather, scatter,
+    sum_rows,
+};
 use super::irreps::{INDEPENDENCE_TOLERANCE, IrrepBasis, NUM_PARTS, PAIRS};
-use super::tables::{NUM_ANCHORS, NUM_KERNEL_POINTS};
+use super::tables::NUM_ANCHORS;
 use crate::backward::{FusedOp, apply};
 use crate::host::{HostView, from_host, matmul_views, zeroed};
 
@@ -23,14 +26,14 @@ const TILE_FLOATS: usize = 1 << 17;
 /// Per-thread buffers of one query's gather.
 struct GatherScratch {
     gathered: Vec<f32>,
-    nonzero: Vec<(usize, usize, f32)>,
+    nonzero: Vec<(usize, f32)>,
 }
 
 impl GatherScratch {
     fn new(cin: usize, geometry: &ConvGeometry) -> Self {
         Self {
             gathered: vec![0.0; PAIRS * cin],
-            nonzero: vec![(0, 0, 0.0); NUM_KERNEL_POINTS * geometry.num_neighbors],
+            nonzero: gather_scratch(geometry),
         }
     }
 }
@@ -49,12 +52,7 @@ fn query_features(
     query_gather(gathered, p, x, cin, geometry, nonzero);
     for (z, part) in z.into_iter().zip(&basis.parts) {
         for (zim, terms) in z.chunks_exact_mut(cin).zip(&part.terms) {
-            zim.fill(0.0);
-            for &(ka, c) in terms {
-                zim.iter_mut()
-                    .zip(&gathered[ka * cin..(ka + 1) * cin])
-                    .for_each(|(o, &v)| *o += c * v);
-            }
+            sum_rows(zim, terms, gathered, cin, 0);
         }
     }
 }
