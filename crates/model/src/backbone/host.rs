@@ -429,7 +429,10 @@ mod tests {
                     *o += w * x[s * width + column + i];
                 }
             }
-            let same = got.iter().zip(&expected).all(|(a, b)| a.to_bits() == b.to_bits());
+            let same = got
+                .iter()
+                .zip(&expected)
+                .all(|(a, b)| a.to_bits() == b.to_bits());
             assert!(same, "width {width}: {got:?} against {expected:?}");
         }
     }
