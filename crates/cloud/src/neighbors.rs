@@ -30,6 +30,7 @@ pub struct Neighbor {
 ///
 /// Summing in sorted order makes the result independent of axis order and signs, so it is exactly
 /// invariant under the signed permutation matrices of the octahedral group.
+#[inline]
 pub fn squared_distance(a: &[f32; 3], b: &[f32; 3]) -> f32 {
     let dx = a[0] - b[0];
     let dy = a[1] - b[1];
@@ -37,11 +38,13 @@ pub fn squared_distance(a: &[f32; 3], b: &[f32; 3]) -> f32 {
     sorted_sum3(dx * dx, dy * dy, dz * dz)
 }
 
-/// `(lo + mid) + hi` of three non-negative values.
+/// `(lo + mid) + hi` of three non-negative values, sorted by min and max (no branch, so runs of
+/// distances vectorise).
+#[inline]
 fn sorted_sum3(a: f32, b: f32, c: f32) -> f32 {
-    let (lo, hi) = if a <= b { (a, b) } else { (b, a) };
-    let (mid, hi) = if hi <= c { (hi, c) } else { (c, hi) };
-    let (lo, mid) = if lo <= mid { (lo, mid) } else { (mid, lo) };
+    let (lo, hi) = (a.min(b), a.max(b));
+    let (mid, hi) = (hi.min(c), hi.max(c));
+    let (lo, mid) = (lo.min(mid), lo.max(mid));
     (lo + mid) + hi
 }
 

@@ -11,6 +11,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::CloudError;
+use crate::grid::RadiusGrid;
 use crate::neighbors::{KdTree, check_finite};
 use crate::voxel::{VoxelMode, voxel_subsample_points};
 
@@ -205,27 +206,31 @@ impl Pyramid {
 }
 
 /// One stage's two clouds with their KD-trees.
-struct Stage {
-    ref_points: Vec<[f32; 3]>,
-    src_points: Vec<[f32; 3]>,
-    ref_tree: KdTree,
-    src_tree: KdTree,
+/// The grids of one stage's (ref, src) clouds, as a neighbour search support.
+struct Support {
+    ref_grid: RadiusGrid,
+    src_grid: RadiusGrid,
 }
 
-impl Stage {
-    fn new(ref_points: Vec<[f32; 3]>, src_points: Vec<[f32; 3]>) -> Result<Self, CloudError> {
-        let ref_tree = KdTree::new(&ref_points)?;
-        let src_tree = KdTree::new(&src_points)?;
+impl Support {
+    /// Grids with cells of `radius_m`, the one radius each stage is searched at.
+    fn new(
+        ref_points: &[[f32; 3]],
+        src_points: &[[f32; 3]],
+        radius_m: f32,
+    ) -> Result<Self, CloudError> {
+        let (ref_grid, src_grid) = rayon::join(
+            || RadiusGrid::new(ref_points, radius_m),
+            || RadiusGrid::new(src_points, radius_m),
+        );
         Ok(Self {
-            ref_points,
-            src_points,
-            ref_tree,
-            src_tree,
+            ref_grid: ref_grid?,
+            src_grid: src_grid?,
         })
     }
 
     fn len(&self) -> usize {
-        self.ref_points.len() + self.src_points.len()
+        self.ref_grid.len() + self.src_grid.len()
     }
 }
 
@@ -310,41 +315,47 @@ pub fn radius_neighbor_table(
     check_finite(queries, "radius search queries")?;
     let (q_ref, q_src) = queries.split_at(query_lengths[0]);
     let (s_ref, s_src) = support.split_at(support_lengths[0]);
-    let query_stage = Stage::new(q_ref.to_vec(), q_src.to_vec())?;
-    let support_stage = Stage::new(s_ref.to_vec(), s_src.to_vec())?;
-    Ok(radius_table(&query_stage, &support_stage, radius_m, limit))
+    let support = Support::new(s_ref, s_src, radius_m)?;
+    Ok(radius_table((q_ref, q_src), &support, radius_m, limit))
 }
 
 /// Radius neighbours of the stacked queries in the stacked support, ref in ref and src in src,
 /// as a padded table.
-fn radius_table(queries: &Stage, support: &Stage, radius_m: f32, limit: usize) -> NeighborTable {
-    let offset = support.ref_points.len();
-    let rows: Vec<Vec<usize>> = queries
-        .ref_points
-        .par_iter()
-        .map(|q| (q, &support.ref_tree, 0))
-        .chain(
-            queries
-                .src_points
-                .par_iter()
-                .map(|q| (q, &support.src_tree, offset)),
-        )
-        .map(|(q, tree, base)| {
-            tree.radius(q, radius_m, Some(limit))
-                .into_iter()
-                .map(|n| n.index + base)
-                .collect()
+fn radius_table(
+    (ref_queries, src_queries): (&[[f32; 3]], &[[f32; 3]]),
+    support: &Support,
+    radius_m: f32,
+    limit: usize,
+) -> NeighborTable {
+    let offset = support.ref_grid.len();
+    let sentinel = support.len();
+    let num_rows = ref_queries.len() + src_queries.len();
+    // Rows of `limit` slots first, then compacted to the widest row.
+    let mut indices = vec![sentinel; num_rows * limit];
+    let counts: Vec<usize> = indices
+        .par_chunks_mut(limit)
+        .enumerate()
+        .map_init(Vec::new, |keys, (row, slots)| {
+            let (q, grid, base) = match row.checked_sub(ref_queries.len()) {
+                None => (&ref_queries[row], &support.ref_grid, 0),
+                Some(i) => (&src_queries[i], &support.src_grid, offset),
+            };
+            grid.radius_keys(q, radius_m, Some(limit), keys);
+            for (slot, key) in slots.iter_mut().zip(keys.iter()) {
+                *slot = (key & u64::from(u32::MAX)) as usize + base;
+            }
+            keys.len()
         })
         .collect();
-    let sentinel = support.len();
-    let num_cols = rows.iter().map(Vec::len).max().unwrap_or(0);
-    let mut indices = Vec::with_capacity(rows.len() * num_cols);
-    for row in &rows {
-        indices.extend_from_slice(row);
-        indices.resize(indices.len() + num_cols - row.len(), sentinel);
+    let num_cols = counts.iter().copied().max().unwrap_or(0);
+    if num_cols < limit {
+        for row in 0..num_rows {
+            indices.copy_within(row * limit..row * limit + num_cols, row * num_cols);
+        }
+        indices.truncate(num_rows * num_cols);
     }
     NeighborTable {
-        num_rows: rows.len(),
+        num_rows,
         num_cols,
         indices,
         sentinel,
@@ -364,9 +375,11 @@ pub fn build_pyramid(
     config: &PyramidConfig,
 ) -> Result<Pyramid, CloudError> {
     config.validate()?;
-    let stages = stage_points(ref_points, src_points, config)?
-        .into_iter()
-        .map(|(r, s)| Stage::new(r, s))
+    let stages = stage_points(ref_points, src_points, config)?;
+    let supports = stages
+        .iter()
+        .enumerate()
+        .map(|(i, (r, s))| Support::new(r, s, config.radius_m(i)))
         .collect::<Result<Vec<_>, _>>()?;
     let limits = &config.neighbor_limits;
     let mut pyramid = Pyramid {
@@ -376,26 +389,32 @@ pub fn build_pyramid(
         subsampling: Vec::with_capacity(stages.len() - 1),
         upsampling: Vec::with_capacity(stages.len() - 1),
     };
-    for (i, stage) in stages.iter().enumerate() {
+    for (i, (r, s)) in stages.iter().enumerate() {
         let radius = config.radius_m(i);
+        let queries = (r.as_slice(), s.as_slice());
         pyramid
             .neighbors
-            .push(radius_table(stage, stage, radius, limits[i]));
-        if let Some(next) = stages.get(i + 1) {
-            pyramid
-                .subsampling
-                .push(radius_table(next, stage, radius, limits[i]));
-            pyramid
-                .upsampling
-                .push(radius_table(stage, next, 2.0 * radius, limits[i + 1]));
+            .push(radius_table(queries, &supports[i], radius, limits[i]));
+        if let Some((next_r, next_s)) = stages.get(i + 1) {
+            pyramid.subsampling.push(radius_table(
+                (next_r, next_s),
+                &supports[i],
+                radius,
+                limits[i],
+            ));
+            // 2 r_i is r_{i+1} exactly (powers of two), the radius of the next stage's grids.
+            pyramid.upsampling.push(radius_table(
+                queries,
+                &supports[i + 1],
+                2.0 * radius,
+                limits[i + 1],
+            ));
         }
     }
-    for stage in stages {
-        pyramid
-            .lengths
-            .push([stage.ref_points.len(), stage.src_points.len()]);
-        let mut stacked = stage.ref_points;
-        stacked.extend_from_slice(&stage.src_points);
+    for (r, s) in stages {
+        pyramid.lengths.push([r.len(), s.len()]);
+        let mut stacked = r;
+        stacked.extend_from_slice(&s);
         pyramid.points.push(stacked);
     }
     Ok(pyramid)
