@@ -303,6 +303,12 @@ impl ResnetBottleneckBlockEpn {
         let y = span("unary1", || self.unary1.forward(x.clone()));
         let y = span("interso3", || self.interso3.forward(y, geometry));
         let y = span("norm", || self.norm.forward_leaky(y));
+        if crate::host::enabled(&y)
+            && self.unary2.no_relu
+            && self.skip_conv.as_ref().is_none_or(|conv| conv.no_relu)
+        {
+            return self.fused_tail(x, y, geometry);
+        }
         let y = span("unary2", || self.unary2.forward(y));
         let shortcut = span("shortcut", || {
             let skip = if self.strided {
@@ -316,6 +322,62 @@ impl ResnetBottleneckBlockEpn {
             }
         });
         span("join", || residual_join(y, shortcut))
+    }
+
+    /// The inference tail on the host: the products of `unary2` and the shortcut, then both
+    /// GroupNorms and the join in one pass ([`super::host::norm_join`]); the composed tail above
+    /// is its twin.
+    ///
+    /// # Shapes
+    /// `x`: `(S, 6, Cin)`, `y`: `(P, 6, mid)` -> `(P, 6, Cout)`.
+    fn fused_tail(&self, x: Tensor<3>, y: Tensor<3>, geometry: &ConvGeometry) -> Tensor<3> {
+        use crate::host::HostView;
+        let y = span("unary2", || crate::layers::linear(&self.unary2.mlp, y));
+        let (shortcut, skip_conv) = span("shortcut", || {
+            let skip = if self.strided {
+                max_pool(x, geometry)
+            } else {
+                x
+            };
+            match &self.skip_conv {
+                Some(conv) => (crate::layers::linear(&conv.mlp, skip), Some(conv)),
+                None => (skip, None),
+            }
+        });
+        span("join", || {
+            let view = |n: &GroupNormEpn| {
+                [
+                    HostView::new(&n.norm.weight.val()),
+                    HostView::new(&n.norm.bias.val()),
+                ]
+            };
+            let y_params = view(&self.unary2.norm);
+            let s_params = skip_conv.map(|conv| view(&conv.norm));
+            fn params<'a>(
+                [w, b]: &'a [HostView; 2],
+                n: &GroupNormEpn,
+            ) -> super::host::NormParams<'a> {
+                super::host::NormParams {
+                    weight: w.values(),
+                    bias: b.values(),
+                    groups: n.num_groups,
+                }
+            }
+            let shortcut = HostView::new(&shortcut);
+            crate::host::in_place(y, |y| {
+                super::host::norm_join(
+                    y,
+                    params(&y_params, &self.unary2.norm),
+                    shortcut.values(),
+                    s_params
+                        .as_ref()
+                        .zip(skip_conv)
+                        .map(|(p, conv)| params(p, &conv.norm)),
+                    GROUP_NORM_EPS,
+                    LEAKY_RELU_SLOPE as f32,
+                );
+            })
+        })
     }
 }
 

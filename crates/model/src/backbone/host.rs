@@ -309,45 +309,73 @@ pub fn max_pool_values(x: &[f32], width: usize, geometry: &ConvGeometry) -> Vec<
     out
 }
 
-/// Per-channel `Σ_rows term(x[row, c], centre[c])` in `f64`, in fixed row blocks added in order
-/// (so the result does not depend on the thread count). Accumulating per channel keeps the
-/// inner loop free of a serial dependency, so it vectorises.
-fn channel_sums(x: &[f32], centre: &[f64], square: bool) -> Vec<f64> {
-    let c = centre.len();
+/// Per-channel `Σ_rows d` and `Σ_rows d²` of `d = x[row, c] - shift[c]` in `f64`, in one pass,
+/// in fixed row blocks added in order (so the result does not depend on the thread count).
+/// Accumulating per channel keeps the inner loop free of a serial dependency, so it vectorises.
+fn shifted_channel_sums(x: &[f32], shift: &[f64]) -> (Vec<f64>, Vec<f64>) {
+    let c = shift.len();
     x.par_chunks(ROWS_PER_PARTIAL * c)
         .map(|block| {
-            let mut sums = vec![0.0f64; c];
+            let mut sums = vec![0.0f64; 2 * c];
+            let (first, second) = sums.split_at_mut(c);
             for row in block.chunks_exact(c) {
-                for ((s, &v), &m) in sums.iter_mut().zip(row).zip(centre) {
+                for (((s1, s2), &v), &m) in
+                    first.iter_mut().zip(second.iter_mut()).zip(row).zip(shift)
+                {
                     let d = f64::from(v) - m;
-                    *s += if square { d * d } else { d };
+                    *s1 += d;
+                    *s2 += d * d;
                 }
             }
             sums
         })
         .collect::<Vec<_>>()
         .into_iter()
-        .fold(vec![0.0; c], |mut acc, partial| {
-            acc.iter_mut().zip(partial).for_each(|(a, v)| *a += v);
-            acc
+        .fold((vec![0.0; c], vec![0.0; c]), |(mut s1, mut s2), partial| {
+            let (p1, p2) = partial.split_at(c);
+            s1.iter_mut().zip(p1).for_each(|(a, v)| *a += v);
+            s2.iter_mut().zip(p2).for_each(|(a, v)| *a += v);
+            (s1, s2)
         })
 }
 
 /// The per-channel mean and variance of `(M, C)` rows with statistics per group of
-/// `C / groups` channels over all M rows (mean, then the mean square of the centred values, in
-/// `f64`), as [`group_norm`] uses them.
+/// `C / groups` channels over all M rows, as [`group_norm`] uses them: one pass of sums shifted
+/// by the first row (a value of each channel's own range, so the sum of squares does not lose
+/// the variance to cancellation as raw moments would), then per group, in `f64`,
+/// `Σ (x - m)² = Σ_ch [Σ d² + 2 (shift - m) Σ d + M (shift - m)²]`.
 fn group_statistics(x: &[f32], c: usize, groups: usize) -> (Vec<f64>, Vec<f64>) {
     let per_group = c / groups;
-    let count = (x.len() / c * per_group) as f64;
-    let per_channel = |sums: Vec<f64>| -> Vec<f64> {
-        let by_group: Vec<f64> = sums
-            .chunks_exact(per_group)
-            .map(|g| g.iter().sum())
-            .collect();
-        (0..c).map(|ch| by_group[ch / per_group] / count).collect()
+    let rows = x.len() / c;
+    let count = (rows * per_group) as f64;
+    let shift: Vec<f64> = x.iter().take(c).map(|&v| f64::from(v)).collect();
+    let shift = if shift.len() == c {
+        shift
+    } else {
+        vec![0.0; c]
     };
-    let means = per_channel(channel_sums(x, &vec![0.0; c], false));
-    let variances = per_channel(channel_sums(x, &means, true));
+    let (first, second) = shifted_channel_sums(x, &shift);
+    let mut means = vec![0.0; c];
+    let mut variances = vec![0.0; c];
+    for g in 0..groups {
+        let channels = g * per_group..(g + 1) * per_group;
+        let mean = channels
+            .clone()
+            .map(|ch| shift[ch] * rows as f64 + first[ch])
+            .sum::<f64>()
+            / count;
+        let squares: f64 = channels
+            .clone()
+            .map(|ch| {
+                let offset = shift[ch] - mean;
+                second[ch] + 2.0 * offset * first[ch] + rows as f64 * offset * offset
+            })
+            .sum();
+        for ch in channels {
+            means[ch] = mean;
+            variances[ch] = (squares / count).max(0.0);
+        }
+    }
     (means, variances)
 }
 
@@ -368,12 +396,7 @@ pub fn group_norm(
 ) -> (Vec<f64>, Vec<f64>) {
     let c = weight.len();
     let (means, variances) = group_statistics(x, c, groups);
-    let (scale, shift): (Vec<f32>, Vec<f32>) = (0..c)
-        .map(|ch| {
-            let s = f64::from(weight[ch]) / (variances[ch] + eps).sqrt();
-            (s as f32, (f64::from(bias[ch]) - means[ch] * s) as f32)
-        })
-        .unzip();
+    let (scale, shift) = norm_affine(&means, &variances, weight, bias, eps);
     // LeakyReLU with a slope below 1 is max(y, slope · y); slope 1 is the identity.
     let slope = slope.unwrap_or(1.0);
     x.par_chunks_mut(ROWS_PER_PARTIAL * c).for_each(|block| {
@@ -385,6 +408,83 @@ pub fn group_norm(
         }
     });
     (means, variances)
+}
+
+/// GroupNorm as a per-channel `x * scale + shift`.
+fn norm_affine(
+    means: &[f64],
+    variances: &[f64],
+    weight: &[f32],
+    bias: &[f32],
+    eps: f64,
+) -> (Vec<f32>, Vec<f32>) {
+    (0..weight.len())
+        .map(|ch| {
+            let s = f64::from(weight[ch]) / (variances[ch] + eps).sqrt();
+            (s as f32, (f64::from(bias[ch]) - means[ch] * s) as f32)
+        })
+        .unzip()
+}
+
+/// The affine parameters and group count of one GroupNorm, for [`norm_join`].
+#[derive(Debug, Clone, Copy)]
+pub struct NormParams<'a> {
+    /// Per-channel scale `(C)`.
+    pub weight: &'a [f32],
+    /// Per-channel shift `(C)`.
+    pub bias: &'a [f32],
+    /// Groups of `C / groups` channels sharing statistics.
+    pub groups: usize,
+}
+
+/// The bottleneck block's tail in one pass over its output: `y = LeakyReLU(GN_y(y) + GN_s(s))`,
+/// or `LeakyReLU(GN_y(y) + s)` without `s_norm`. Its composed twin is [`group_norm`] on each
+/// (no slope), then [`add_leaky`]; the values are the same bytes, as each element takes the same
+/// operations in the same order, and the two normalised tensors are never written.
+///
+/// # Shapes
+/// `y`, `s`: `(M, C)` row-major.
+pub fn norm_join(
+    y: &mut [f32],
+    y_norm: NormParams<'_>,
+    s: &[f32],
+    s_norm: Option<NormParams<'_>>,
+    eps: f64,
+    slope: f32,
+) {
+    let c = y_norm.weight.len();
+    let affine = |x: &[f32], p: NormParams<'_>| {
+        let (means, variances) = group_statistics(x, c, p.groups);
+        norm_affine(&means, &variances, p.weight, p.bias, eps)
+    };
+    let (y_scale, y_shift) = affine(y, y_norm);
+    let s_affine = s_norm.map(|p| affine(s, p));
+    y.par_chunks_mut(ROWS_PER_PARTIAL * c)
+        .zip(s.par_chunks(ROWS_PER_PARTIAL * c))
+        .for_each(|(y, s)| {
+            for (y, s) in y.chunks_exact_mut(c).zip(s.chunks_exact(c)) {
+                match &s_affine {
+                    Some((s_scale, s_shift)) => {
+                        for ((((v, &t), &a), &b), (&sa, &sb)) in y
+                            .iter_mut()
+                            .zip(s)
+                            .zip(&y_scale)
+                            .zip(&y_shift)
+                            .zip(s_scale.iter().zip(s_shift))
+                        {
+                            let sum = (*v * a + b) + (t * sa + sb);
+                            *v = sum.max(sum * slope);
+                        }
+                    }
+                    None => {
+                        for (((v, &t), &a), &b) in y.iter_mut().zip(s).zip(&y_scale).zip(&y_shift) {
+                            let sum = (*v * a + b) + t;
+                            *v = sum.max(sum * slope);
+                        }
+                    }
+                }
+            }
+        });
 }
 
 /// `x = LeakyReLU(x + y)` in place (the residual join of the bottleneck block).
@@ -408,6 +508,102 @@ mod tests {
 
     use super::super::geometry::NeighborIndices;
     use super::*;
+
+    #[test]
+    fn one_pass_group_statistics_match_the_two_pass_definition_far_from_zero() {
+        // Channels with means of 1e3 and spreads of 1e-2: raw moments would lose the variance.
+        let (rows, c, groups) = (2 * ROWS_PER_PARTIAL + 5, 6, 2);
+        let draws = crate::test_util::uniform_values(rows * c, 17);
+        let x: Vec<f32> = draws
+            .iter()
+            .enumerate()
+            .map(|(i, &v)| (1000.0 + (i % c) as f64 * 0.01 + v * 0.01) as f32)
+            .collect();
+        let (means, variances) = group_statistics(&x, c, groups);
+        let per_group = c / groups;
+        for g in 0..groups {
+            let values: Vec<f64> = x
+                .chunks_exact(c)
+                .flat_map(|row| &row[g * per_group..(g + 1) * per_group])
+                .map(|&v| f64::from(v))
+                .collect();
+            let mean = values.iter().sum::<f64>() / values.len() as f64;
+            let var = values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / values.len() as f64;
+            for ch in g * per_group..(g + 1) * per_group {
+                assert!(
+                    (means[ch] - mean).abs() <= 1e-12 * mean,
+                    "{} {mean}",
+                    means[ch]
+                );
+                assert!(
+                    (variances[ch] - var).abs() <= 1e-9 * var,
+                    "{} {var}",
+                    variances[ch]
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn norm_join_gives_the_bytes_of_its_composed_twin() {
+        let (rows, c, groups) = (ROWS_PER_PARTIAL + 37, 24, 4);
+        let draws = crate::test_util::uniform_values(2 * rows * c + 4 * c, 31);
+        let f = |range: std::ops::Range<usize>, scale: f64, offset: f64| -> Vec<f32> {
+            draws[range]
+                .iter()
+                .map(|&v| (v * scale + offset) as f32)
+                .collect()
+        };
+        let y = f(0..rows * c, 3.0, 0.5);
+        let s = f(rows * c..2 * rows * c, 0.2, -1.0);
+        let params: Vec<Vec<f32>> = (0..4)
+            .map(|i| f(2 * rows * c + i * c..2 * rows * c + (i + 1) * c, 1.0, 0.3))
+            .collect();
+        let norm = |i: usize| NormParams {
+            weight: &params[i],
+            bias: &params[i + 1],
+            groups,
+        };
+        for with_norm in [true, false] {
+            let mut twin_y = y.clone();
+            group_norm(
+                &mut twin_y,
+                norm(0).weight,
+                norm(0).bias,
+                groups,
+                GROUP_NORM_EPS,
+                None,
+            );
+            let mut twin_s = s.clone();
+            if with_norm {
+                group_norm(
+                    &mut twin_s,
+                    norm(2).weight,
+                    norm(2).bias,
+                    groups,
+                    GROUP_NORM_EPS,
+                    None,
+                );
+            }
+            add_leaky(&mut twin_y, &twin_s, 0.1);
+            let mut fused = y.clone();
+            norm_join(
+                &mut fused,
+                norm(0),
+                &s,
+                with_norm.then(|| norm(2)),
+                GROUP_NORM_EPS,
+                0.1,
+            );
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(
+                bits(&fused),
+                bits(&twin_y),
+                "with the shortcut's norm: {with_norm}"
+            );
+            assert!(fused.iter().any(|&v| v < 0.0) && fused.iter().any(|&v| v > 0.0));
+        }
+    }
 
     #[test]
     fn sum_rows_gives_the_bytes_of_the_plain_sum_at_every_blocking() {
