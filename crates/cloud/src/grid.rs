@@ -128,6 +128,50 @@ impl RadiusGrid {
         x + self.dims[0] * (y + self.dims[1] * z)
     }
 
+    /// Calls `visit(xs, ys, zs, indices)` on runs of the grid's points (coordinates per axis and
+    /// original indices) that together hold every point differing from `query` by at most
+    /// `reach_m` on each axis, and some more: the caller decides which are near.
+    pub fn visit_near(
+        &self,
+        query: &[f64; 3],
+        reach_m: f64,
+        mut visit: impl FnMut(&[f32], &[f32], &[f32], &[u32]),
+    ) {
+        if self.is_empty()
+            || reach_m.is_nan()
+            || reach_m < 0.0
+            || query.iter().any(|c| !c.is_finite())
+        {
+            return;
+        }
+        // The margin covers rounding q -/+ reach to f32; `coord` is monotone, so every point in
+        // the box lies in a cell of the range.
+        let range = |axis: usize| {
+            let q = query[axis];
+            let reach = reach_m * (1.0 + 1e-3) + q.abs() * 1e-6;
+            (
+                self.coord((q - reach) as f32, axis),
+                self.coord((q + reach) as f32, axis),
+            )
+        };
+        let [(x0, x1), (y0, y1), (z0, z1)] = [0, 1, 2].map(range);
+        let [xs, ys, zs] = &self.coords;
+        for z in z0..=z1 {
+            for y in y0..=y1 {
+                let row = self.dims[0] * (y + self.dims[1] * z);
+                let run = self.starts[row + x0] as usize..self.starts[row + x1 + 1] as usize;
+                if !run.is_empty() {
+                    visit(
+                        &xs[run.clone()],
+                        &ys[run.clone()],
+                        &zs[run.clone()],
+                        &self.indices[run],
+                    );
+                }
+            }
+        }
+    }
+
     /// Every point with `distance_sq < radius_m * radius_m`, sorted by (distance, index), keeping
     /// at most `max_neighbors` (the nearest): exactly [`KdTree::radius`](crate::neighbors::KdTree::radius)
     /// over the same points.
@@ -161,46 +205,25 @@ impl RadiusGrid {
     ) {
         keys.clear();
         let radius_sq = radius_m * radius_m;
-        if self.is_empty()
-            || radius_m.is_nan()
-            || radius_m <= 0.0
-            || query.iter().any(|c| !c.is_finite())
-            || max_neighbors == Some(0)
-        {
+        if radius_m.is_nan() || radius_m <= 0.0 || max_neighbors == Some(0) {
             return;
         }
         // A point inside the radius differs from the query by less than r (1 + 3 * 2^-24) per
-        // axis; the margin also covers the rounding of q -/+ r.
-        let reach = |axis: usize| {
-            let q = query[axis];
-            let r = radius_m * (1.0 + 1e-3) + q.abs() * 1e-6;
-            (self.coord(q - r, axis), self.coord(q + r, axis))
-        };
-        let [(x0, x1), (y0, y1), (z0, z1)] = [0, 1, 2].map(reach);
-        let [xs, ys, zs] = &self.coords;
-        for z in z0..=z1 {
-            for y in y0..=y1 {
-                let row = self.dims[0] * (y + self.dims[1] * z);
-                let begin = self.starts[row + x0] as usize;
-                let end = self.starts[row + x1 + 1] as usize;
-                // Every candidate is written, and only those inside advance the end: no branch.
-                let start = keys.len();
-                keys.resize(start + end - begin, 0);
-                let out = &mut keys[start..];
-                let mut kept = 0;
-                for (((&x, &y), &z), &index) in xs[begin..end]
-                    .iter()
-                    .zip(&ys[begin..end])
-                    .zip(&zs[begin..end])
-                    .zip(&self.indices[begin..end])
-                {
-                    let d = squared_distance(query, &[x, y, z]);
-                    out[kept] = u64::from(d.to_bits()) << 32 | u64::from(index);
-                    kept += usize::from(d < radius_sq);
-                }
-                keys.truncate(start + kept);
+        // axis (the margin of `visit_near` covers that).
+        let query64 = query.map(f64::from);
+        self.visit_near(&query64, f64::from(radius_m), |xs, ys, zs, indices| {
+            // Every candidate is written, and only those inside advance the end: no branch.
+            let start = keys.len();
+            keys.resize(start + indices.len(), 0);
+            let out = &mut keys[start..];
+            let mut kept = 0;
+            for (((&x, &y), &z), &index) in xs.iter().zip(ys).zip(zs).zip(indices) {
+                let d = squared_distance(query, &[x, y, z]);
+                out[kept] = u64::from(d.to_bits()) << 32 | u64::from(index);
+                kept += usize::from(d < radius_sq);
             }
-        }
+            keys.truncate(start + kept);
+        });
         if let Some(cap) = max_neighbors
             && cap < keys.len()
         {

@@ -12,6 +12,8 @@ use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use se3et_cloud::grid::RadiusGrid;
+
 use crate::RegistrationError;
 
 /// How the neighbours of a point are gathered (Open3D's `KDTreeSearchParam{KNN,Radius,Hybrid}`).
@@ -57,10 +59,13 @@ pub(crate) fn validate_search(
     }
 }
 
-/// A KD-tree over a cloud's points (in f64, as Open3D searches) answering [`NeighborSearch`] queries.
+/// A KD-tree over a cloud's points (in f64, as Open3D searches) answering [`NeighborSearch`] queries,
+/// with a uniform grid beside it for nearest-point searches within a bound when built for one
+/// ([`PointIndex::with_grid`]).
 pub struct PointIndex {
     tree: ImmutableKdTree<f64, 3>,
     points: Vec<[f64; 3]>,
+    grid: Option<RadiusGrid>,
 }
 
 impl PointIndex {
@@ -79,7 +84,56 @@ impl PointIndex {
             ImmutableKdTree::new_from_slice(&points).map_err(|e| RegistrationError::Index {
                 reason: e.to_string(),
             })?;
-        Ok(Self { tree, points })
+        Ok(Self {
+            tree,
+            points,
+            grid: None,
+        })
+    }
+
+    /// [`PointIndex::new`] with a grid of cells of `cell_m` (best: the bound of the searches to
+    /// come), on which [`PointIndex::nearest_within`] visits the cells around the query instead
+    /// of descending the tree: a query far from the cloud costs nothing. (The kNN, radius and
+    /// hybrid searches keep the tree: with many points in the radius and a `max_nn` below their
+    /// count, the tree's bounded kNN is faster than collecting and sorting the radius.)
+    ///
+    /// # Errors
+    /// Those of [`PointIndex::new`]; [`RegistrationError::Index`] for a cell that is not finite
+    /// and positive.
+    pub fn with_grid(points: &[[f32; 3]], cell_m: f64) -> Result<Self, RegistrationError> {
+        let mut index = Self::new(points)?;
+        index.grid =
+            Some(
+                RadiusGrid::new(points, cell_m as f32).map_err(|e| RegistrationError::Index {
+                    reason: e.to_string(),
+                })?,
+            );
+        Ok(index)
+    }
+
+    /// The nearest point to `query` (ties by index on the grid) as `(index, squared distance)`,
+    /// if its squared distance is below `bound_m²`.
+    pub fn nearest_within(&self, query: &[f64; 3], bound_m: f64) -> Option<(u32, f64)> {
+        let bound_sq = bound_m * bound_m;
+        let Some(grid) = &self.grid else {
+            let mut found = Vec::with_capacity(1);
+            self.knn(query, 1, &mut found);
+            return found.first().copied().filter(|&(_, d2)| d2 < bound_sq);
+        };
+        let mut best: Option<(u32, f64)> = None;
+        grid.visit_near(query, bound_m, |xs, ys, zs, indices| {
+            for (((&x, &y), &z), &i) in xs.iter().zip(ys).zip(zs).zip(indices) {
+                let d2 = squared_distance(query, &[x, y, z].map(f64::from));
+                let closer = match best {
+                    None => d2 < bound_sq,
+                    Some((j, e)) => d2 < e || (d2 == e && i < j),
+                };
+                if closer {
+                    best = Some((i, d2));
+                }
+            }
+        });
+        best
     }
 
     /// The indexed points, in f64.
@@ -330,8 +384,23 @@ mod tests {
 
     #[test]
     fn point_index_searches_match_brute_force_on_a_random_cloud() {
-        let points = random_cloud(400, 3);
-        let index = PointIndex::new(&points).unwrap();
+        // Every third point snapped to a lattice, so that distances tie; with and without grids
+        // (cells at, below and above the bounds).
+        let mut points = random_cloud(400, 3);
+        for p in points.iter_mut().step_by(3) {
+            *p = p.map(|c| (c * 10.0).round() / 10.0);
+        }
+        for index in [
+            PointIndex::new(&points).unwrap(),
+            PointIndex::with_grid(&points, 0.12).unwrap(),
+            PointIndex::with_grid(&points, 0.05).unwrap(),
+            PointIndex::with_grid(&points, 0.4).unwrap(),
+        ] {
+            check_searches_against_brute_force(&points, &index);
+        }
+    }
+
+    fn check_searches_against_brute_force(points: &[[f32; 3]], index: &PointIndex) {
         let mut out = Vec::new();
         for search in [
             NeighborSearch::Knn { k: 7 },
@@ -345,11 +414,26 @@ mod tests {
             for q in (0..points.len()).step_by(13) {
                 index.search(&index.points()[q], &search, &mut out);
                 let got: Vec<u32> = out.iter().map(|a| a.0).collect();
-                assert_eq!(
-                    got,
-                    brute_force(&points, q, &search),
-                    "{search:?} query {q}"
-                );
+                assert_eq!(got, brute_force(points, q, &search), "{search:?} query {q}");
+            }
+        }
+        // The nearest within a bound, from queries off the cloud too.
+        for (i, q) in random_cloud(200, 4).iter().chain(points).enumerate() {
+            let q = q.map(|c| f64::from(c) * 1.2 - 0.1);
+            for bound in [0.03, 0.1, 0.3] {
+                let brute = index
+                    .points()
+                    .iter()
+                    .enumerate()
+                    .map(|(j, p)| (j as u32, squared_distance(&q, p)))
+                    .min_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)))
+                    .filter(|a| a.1 < bound * bound);
+                let got = index.nearest_within(&q, bound);
+                // The tree breaks ties its own way; the distance is the same.
+                match index.grid {
+                    Some(_) => assert_eq!(got, brute, "query {i}, bound {bound}"),
+                    None => assert_eq!(got.map(|a| a.1), brute.map(|a| a.1), "query {i}"),
+                }
             }
         }
     }

@@ -29,7 +29,7 @@ use nalgebra::{Isometry3, Point3, Vector3};
 use serde::{Deserialize, Serialize};
 
 use crate::RegistrationError;
-use crate::normals::{NeighborSearch, PointIndex};
+use crate::normals::PointIndex;
 use crate::plausibility::{Plausibility, PlausibilityConfig, plausibility_on_index};
 use crate::scale::strided_sample;
 
@@ -185,15 +185,19 @@ impl<'a> Verifier<'a> {
             .len()
             .div_ceil(config.normal_sample_points)
             .max(1);
+        // Grids sized to the bounded searches of `score`: the overlap's largest distance and the
+        // normal check's; the plausibility check's wider one keeps the tree.
+        let overlap_bound_m = Self::overlap_bound_m(config, spacing_m);
+        let normal_bound_m = config.normal_distance_voxels * ref_with_normals.voxel_size_m;
         Ok(Self {
             config: config.clone(),
             spacing_m,
             ref_points,
-            ref_index: PointIndex::new(ref_points)?,
+            ref_index: PointIndex::with_grid(ref_points, overlap_bound_m)?,
             src_points,
             src_sample: strided_sample(src_points, config.sample_points),
             ref_normal_cloud: ref_with_normals,
-            ref_normal_index: PointIndex::new(ref_with_normals.points)?,
+            ref_normal_index: PointIndex::with_grid(ref_with_normals.points, normal_bound_m)?,
             src_normal_sample: src_with_normals
                 .points
                 .iter()
@@ -202,6 +206,11 @@ impl<'a> Verifier<'a> {
                 .map(|(p, n)| (*p, *n))
                 .collect(),
         })
+    }
+
+    /// The largest distance the overlap counts, metres.
+    fn overlap_bound_m(config: &VerifyConfig, spacing_m: f64) -> f64 {
+        config.distances_spacings.into_iter().fold(0.0, f64::max) * spacing_m
     }
 
     /// The verification of `ref_from_src`.
@@ -213,16 +222,17 @@ impl<'a> Verifier<'a> {
         ref_from_src: &Isometry3<f64>,
     ) -> Result<HypothesisScore, RegistrationError> {
         let config = &self.config;
-        let search = NeighborSearch::Knn { k: 1 };
-        let mut found = Vec::new();
         let limits = config
             .distances_spacings
             .map(|d| (d * self.spacing_m).powi(2));
+        let overlap_bound_m = Self::overlap_bound_m(config, self.spacing_m);
         let mut within = [0usize; 3];
         for p in &self.src_sample {
             let q = ref_from_src * to_point(p);
-            self.ref_index.search(&[q.x, q.y, q.z], &search, &mut found);
-            if let Some(&(_, d2)) = found.first() {
+            if let Some((_, d2)) = self
+                .ref_index
+                .nearest_within(&[q.x, q.y, q.z], overlap_bound_m)
+            {
                 for (count, limit) in within.iter_mut().zip(limits) {
                     *count += usize::from(d2 < limit);
                 }
@@ -236,14 +246,12 @@ impl<'a> Verifier<'a> {
         let mut agreeing = 0usize;
         for (p, normal) in &self.src_normal_sample {
             let q = ref_from_src * to_point(p);
-            self.ref_normal_index
-                .search(&[q.x, q.y, q.z], &search, &mut found);
-            let Some(&(index, d2)) = found.first() else {
+            let Some((index, _)) = self
+                .ref_normal_index
+                .nearest_within(&[q.x, q.y, q.z], max_d)
+            else {
                 continue;
             };
-            if d2 >= max_d * max_d {
-                continue;
-            }
             let moved = ref_from_src.rotation * to_vector(normal);
             let ref_normal = to_vector(&self.ref_normal_cloud.normals[index as usize]);
             agreeing += usize::from(moved.dot(&ref_normal) >= min_cos);
