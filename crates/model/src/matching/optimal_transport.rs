@@ -217,6 +217,10 @@ fn sinkhorn_scaling_entry(
     let masked_cols: Vec<bool> = (0..cols)
         .map(|j| (0..rows).all(|i| z[i * cols + j] <= -INF / 2.0))
         .collect();
+    // e^{log_mu} and e^{log_nu}: then e^{u_i + m_i} = mu_i / row_sum_i and e^{v_j} = nu_j / col_sum_j,
+    // a division where the potential's own exp was (the logs are still needed for the output).
+    let mu: Vec<f64> = log_mu.iter().map(|&x| f64::from(x).exp()).collect();
+    let nu: Vec<f64> = log_nu.iter().map(|&x| f64::from(x).exp()).collect();
     let (mut u, mut v) = (vec![0.0f64; rows], vec![0.0f64; cols]);
     let (mut scaled_u, mut exp_v) = (vec![0.0f64; rows], vec![1.0f64; cols]);
     let (mut row_sums, mut col_sums) = (vec![0.0f64; rows], vec![0.0f64; cols]);
@@ -230,13 +234,14 @@ fn sinkhorn_scaling_entry(
                 .for_each(|(s, &k)| *s += k * e);
         }
         for i in 0..rows {
-            u[i] = f64::from(log_mu[i])
-                - if row_sums[i] > 0.0 {
-                    maxima[i] + row_sums[i].ln()
-                } else {
-                    log_sum_exp((0..cols).map(|j| f64::from(z[i * cols + j]) + v[j]))
-                };
-            scaled_u[i] = (u[i] + maxima[i]).exp();
+            if row_sums[i] > 0.0 {
+                u[i] = f64::from(log_mu[i]) - (maxima[i] + row_sums[i].ln());
+                scaled_u[i] = mu[i] / row_sums[i];
+            } else {
+                u[i] = f64::from(log_mu[i])
+                    - log_sum_exp((0..cols).map(|j| f64::from(z[i * cols + j]) + v[j]));
+                scaled_u[i] = (u[i] + maxima[i]).exp();
+            }
         }
         col_sums.fill(0.0);
         for (k_row, &a) in kernel.chunks_exact(cols).zip(&scaled_u) {
@@ -247,10 +252,13 @@ fn sinkhorn_scaling_entry(
         }
         let max_u = u.iter().copied().fold(f64::NEG_INFINITY, f64::max);
         for j in 0..cols {
+            if col_sums[j] > 0.0 {
+                v[j] = f64::from(log_nu[j]) - col_sums[j].ln();
+                exp_v[j] = nu[j] / col_sums[j];
+                continue;
+            }
             v[j] = f64::from(log_nu[j])
-                - if col_sums[j] > 0.0 {
-                    col_sums[j].ln()
-                } else if masked_cols[j] {
+                - if masked_cols[j] {
                     // -INF + LSE(u), to within ln(rows): this potential reaches only entries of
                     // its own column, which stay -INF in f32 either way.
                     -f64::from(INF) + max_u
