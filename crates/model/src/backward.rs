@@ -53,7 +53,12 @@ impl<Op: FusedOp<N>, const N: usize> Backward<Flex, N> for Node<Op> {
     fn backward(self, ops: Ops<Self::State, N>, grads: &mut Gradients, _: &mut Checkpointer) {
         let grad = Tensor::from_primitive::<Flex>(grads.consume::<Flex>(&ops.node));
         let wanted = ops.parents.each_ref().map(Option::is_some);
-        let input_grads = self.0.backward(ops.state, grad, wanted);
+        // Timed per op type under `profile::profiled` (the train-step bench's `--spans`).
+        let name = std::any::type_name::<Op>()
+            .rsplit("::")
+            .next()
+            .unwrap_or("fused op");
+        let input_grads = crate::profile::span(name, || self.0.backward(ops.state, grad, wanted));
         for (parent, input_grad) in ops.parents.into_iter().zip(input_grads) {
             if let (Some(parent), Some(input_grad)) = (parent, input_grad) {
                 let input_grad = input_grad

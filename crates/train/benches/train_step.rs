@@ -9,8 +9,9 @@
 //! the share of the step spent outside the network (the pyramid; a drawn pair costs
 //! milliseconds), and each variant's peak RSS.
 //!
-//! Run: `cargo bench -p se3et-train --bench train_step [-- --runs R] [--no-composed]` (prints
-//! to stderr; the composed path takes several times longer).
+//! Run: `cargo bench -p se3et-train --bench train_step [-- --runs R] [--no-composed] [--spans]`
+//! (prints to stderr; the composed path takes several times longer; `--spans` adds one profiled
+//! step per input with the backward's time per fused op).
 
 use std::time::Instant;
 
@@ -22,6 +23,7 @@ use se3et_data::stream::{PairSource, PairStream, StreamConfig, TrainingPair};
 use se3et_data::synth::indoor::IndoorConfig;
 use se3et_model::config::Se3etConfig;
 use se3et_model::host;
+use se3et_model::profile::{profiled, span};
 use se3et_model::se3et::{Se3et, Se3etInput, StackedPyramid};
 
 #[path = "../../model/benches/common/mod.rs"]
@@ -72,13 +74,18 @@ fn step(
     let stacked = StackedPyramid::from_pyramid(&pyramid, device).expect("stacked");
     phases.pyramid = start.elapsed().as_secs_f64();
     let start = Instant::now();
-    let out = model
-        .forward_train(&stacked, &pair.ref_from_src, 1)
-        .expect("forward_train");
-    let _ = out.loss.clone().into_scalar::<f32>();
+    let out = span("forward", || {
+        let out = model
+            .forward_train(&stacked, &pair.ref_from_src, 1)
+            .expect("forward_train");
+        let _ = out.loss.clone().into_scalar::<f32>();
+        out
+    });
     phases.forward = start.elapsed().as_secs_f64();
     let start = Instant::now();
-    let grads = GradientsParams::from_grads(out.loss.backward(), &model);
+    let grads = span("backward", || {
+        GradientsParams::from_grads(out.loss.backward(), &model)
+    });
     phases.backward = start.elapsed().as_secs_f64();
     let start = Instant::now();
     let model = optimizer.step(1e-4, model, grads);
@@ -145,10 +152,46 @@ fn demo_pair() -> TrainingPair {
     }
 }
 
+/// One more fast step under [`profiled`]: the backward's time per fused op type (its
+/// hand-written backward passes, summed over the calls) and the rest (burn's own backward
+/// passes of the composed ops and the graph's bookkeeping).
+fn print_backward_spans(model: &Se3et, pair: &TrainingPair, device: &Device) {
+    let mut optimizer = AdamConfig::new().with_epsilon(1e-8).init();
+    let (_, profile) = profiled(|| step(model.clone(), &mut optimizer, pair, device));
+    let total = profile
+        .spans
+        .iter()
+        .find(|s| s.path == "backward")
+        .map_or(0.0, |s| s.seconds);
+    let mut ops: Vec<_> = profile
+        .spans
+        .iter()
+        .filter(|s| s.path.starts_with("backward/"))
+        .collect();
+    ops.sort_by(|a, b| b.seconds.total_cmp(&a.seconds));
+    eprintln!("  backward {:.3} s, by fused op (calls, ms):", total);
+    for op in &ops {
+        eprintln!(
+            "    {:<28} {:>4} {:>8.1}",
+            &op.path["backward/".len()..],
+            op.calls,
+            1e3 * op.seconds
+        );
+    }
+    let fused: f64 = ops.iter().filter(|s| s.depth == 1).map(|s| s.seconds).sum();
+    eprintln!(
+        "    {:<28} {:>4} {:>8.1}",
+        "the rest (burn's own ops)",
+        "",
+        1e3 * (total - fused)
+    );
+}
+
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     let runs = common::flag(&args, "--runs", 3);
     let composed = !args.iter().any(|a| a == "--no-composed");
+    let spans = args.iter().any(|a| a == "--spans");
     let device = Device::flex();
     let autodiff = device.clone().autodiff();
     let config = Se3etConfig::from_file(
@@ -203,6 +246,9 @@ fn main() {
             network / forward,
             100.0 * fast.pyramid / fast.total(),
         );
+        if spans {
+            print_backward_spans(&trainable, &pair, &autodiff);
+        }
         if composed {
             let (slow, slow_rss) = host::composed(|| steps(&trainable, &pair, runs, &autodiff));
             eprintln!(

@@ -206,7 +206,7 @@ impl FusedOp<3> for GroupNormOp {
         let device = grad.device();
         let [m, c] = x.dims();
         let (xv, gv) = (HostView::new(&x), HostView::new(&grad));
-        let (x, grad) = (xv.values(), gv.values());
+        let x = xv.values();
         let gamma: Vec<f64> = HostView::new(&weight)
             .values()
             .iter()
@@ -229,34 +229,25 @@ impl FusedOp<3> for GroupNormOp {
             })
             .unzip();
         let slope = self.slope.unwrap_or(1.0);
-        let dz = |g: f32, x: f32, ch: usize| {
-            if x * scale[ch] + shift[ch] > 0.0 {
-                g
-            } else {
-                g * slope
-            }
-        };
-        let sums = grad
+        let sums = gv
+            .values()
             .par_chunks(ROWS_PER_PARTIAL * c)
             .zip(x.par_chunks(ROWS_PER_PARTIAL * c))
-            .map(|(g, x)| {
-                let mut sums = vec![0.0f64; 2 * c];
-                for (gr, xr) in g.chunks_exact(c).zip(x.chunks_exact(c)) {
-                    for ch in 0..c {
-                        let d = f64::from(dz(gr[ch], xr[ch], ch));
-                        sums[ch] += d;
-                        sums[c + ch] += d * (f64::from(xr[ch]) - means[ch]) * rstd[ch];
-                    }
-                }
-                sums
-            })
+            .map(|(g, x)| dz_sums(g, x, &scale, &shift, slope))
             .collect::<Vec<_>>()
             .into_iter()
             .fold(vec![0.0f64; 2 * c], |mut acc, partial| {
                 acc.iter_mut().zip(partial).for_each(|(a, v)| *a += v);
                 acc
             });
-        let (sum_dz, sum_dz_xhat) = sums.split_at(c);
+        // The view shares the gradient's buffer; without it, `dx` can take that buffer over.
+        drop(gv);
+        // Σ dz · x̂ = σ⁻¹ (Σ dz · x − mean · Σ dz), so the loop above reads no statistics.
+        let (sum_dz, sum_dz_x) = sums.split_at(c);
+        let sum_dz_xhat: Vec<f64> = (0..c)
+            .map(|ch| rstd[ch] * (sum_dz_x[ch] - means[ch] * sum_dz[ch]))
+            .collect();
+        let sum_dz_xhat = &sum_dz_xhat[..];
         let dx = want_x.then(|| {
             let per_group = c / self.groups;
             let count = (m * per_group) as f64;
@@ -267,35 +258,21 @@ impl FusedOp<3> for GroupNormOp {
                     .sum::<f64>()
                     / count
             };
-            // dx = a · dz + b · x + c per channel.
-            let coefficients: Vec<[f32; 3]> = (0..c)
-                .map(|ch| {
-                    let (mean_d, mean_dx) = (group_mean(sum_dz, ch), group_mean(sum_dz_xhat, ch));
-                    let r = rstd[ch];
-                    [
-                        (r * gamma[ch]) as f32,
-                        (-r * r * mean_dx) as f32,
-                        (r * r * mean_dx * means[ch] - r * mean_d) as f32,
-                    ]
-                })
-                .collect();
-            let mut dx = zeroed(m * c);
-            dx.par_chunks_mut(ROWS_PER_PARTIAL * c)
-                .zip(grad.par_chunks(ROWS_PER_PARTIAL * c))
-                .zip(x.par_chunks(ROWS_PER_PARTIAL * c))
-                .for_each(|((dx, g), x)| {
-                    for ((dr, gr), xr) in dx
-                        .chunks_exact_mut(c)
-                        .zip(g.chunks_exact(c))
-                        .zip(x.chunks_exact(c))
-                    {
-                        for ch in 0..c {
-                            let [a, b, k] = coefficients[ch];
-                            dr[ch] = a * dz(gr[ch], xr[ch], ch) + b * xr[ch] + k;
-                        }
-                    }
-                });
-            from_host(dx, [m, c], &device)
+            // dx = a · dz + b · x + k per channel.
+            let mut coefficients = [vec![0.0f32; c], vec![0.0f32; c], vec![0.0f32; c]];
+            for ch in 0..c {
+                let (mean_d, mean_dx) = (group_mean(sum_dz, ch), group_mean(sum_dz_xhat, ch));
+                let r = rstd[ch];
+                coefficients[0][ch] = (r * gamma[ch]) as f32;
+                coefficients[1][ch] = (-r * r * mean_dx) as f32;
+                coefficients[2][ch] = (r * r * mean_dx * means[ch] - r * mean_d) as f32;
+            }
+            // Over the gradient's buffer in place: each dz is read before its dx is written.
+            crate::host::in_place(grad, |g| {
+                g.par_chunks_mut(ROWS_PER_PARTIAL * c)
+                    .zip(x.par_chunks(ROWS_PER_PARTIAL * c))
+                    .for_each(|(g, x)| dx_in_place(g, x, &coefficients, [&scale, &shift], slope));
+            })
         });
         let row =
             |sums: &[f64]| from_host(sums.iter().map(|&v| v as f32).collect(), [1, c], &device);
@@ -305,6 +282,60 @@ impl FusedOp<3> for GroupNormOp {
             want_b.then(|| row(sum_dz)),
         ]
     }
+}
+
+/// The gradient through LeakyReLU: `g` where the pre-activation `x · scale + shift` is
+/// positive, `g · slope` elsewhere (a select, so the loops over it vectorise).
+#[inline(always)]
+fn dz(g: f32, x: f32, scale: f32, shift: f32, slope: f32) -> f32 {
+    g * if x * scale + shift > 0.0 { 1.0 } else { slope }
+}
+
+/// `g = a · dz(g) + b · x + k` per element of a block of `(rows, C)` rows, `[a, b, k]` per
+/// channel: the second pass of [`GroupNormOp`]'s backward, over its output gradient. A function
+/// of its own, as the kernels below: inlined into the rayon closure, LLVM left the loop scalar
+/// (5× slower in the train-step bench).
+#[inline(never)]
+fn dx_in_place(
+    g: &mut [f32],
+    x: &[f32],
+    [a, b, k]: &[Vec<f32>; 3],
+    [scale, shift]: [&[f32]; 2],
+    slope: f32,
+) {
+    let c = scale.len();
+    for (gr, xr) in g.chunks_exact_mut(c).zip(x.chunks_exact(c)) {
+        for ((d, &x), ((&a, &b), (&k, (&sc, &sh)))) in gr
+            .iter_mut()
+            .zip(xr)
+            .zip(a.iter().zip(b).zip(k.iter().zip(scale.iter().zip(shift))))
+        {
+            *d = a * dz(*d, x, sc, sh, slope) + b * x + k;
+        }
+    }
+}
+
+/// Per channel, `Σ dz` and `Σ dz · x` over a block of `(rows, C)` rows in `f64`, where
+/// `dz = g · (1 or slope)` by the sign of the pre-activation `x · scale + shift`: the first pass
+/// of [`GroupNormOp`]'s backward. Returns `[Σ dz; Σ dz · x]`.
+#[inline(never)]
+fn dz_sums(g: &[f32], x: &[f32], scale: &[f32], shift: &[f32], slope: f32) -> Vec<f64> {
+    let c = scale.len();
+    let mut sums = vec![0.0f64; 2 * c];
+    let (first, second) = sums.split_at_mut(c);
+    for (gr, xr) in g.chunks_exact(c).zip(x.chunks_exact(c)) {
+        for (((s1, s2), (&g, &x)), (&sc, &sh)) in first
+            .iter_mut()
+            .zip(second.iter_mut())
+            .zip(gr.iter().zip(xr))
+            .zip(scale.iter().zip(shift))
+        {
+            let d = f64::from(dz(g, x, sc, sh, slope));
+            *s1 += d;
+            *s2 += d * f64::from(x);
+        }
+    }
+    sums
 }
 
 /// GroupNorm (and LeakyReLU with `slope`) of `(M, C)` rows as a training op (callers check
