@@ -117,21 +117,26 @@ pub(crate) fn column_sums(values: &[f32], cols: usize) -> Vec<f64> {
     use rayon::prelude::*;
     values
         .par_chunks(ROWS_PER_PARTIAL * cols)
-        .map(|block| {
-            let mut sums = vec![0.0f64; cols];
-            for row in block.chunks_exact(cols) {
-                sums.iter_mut()
-                    .zip(row)
-                    .for_each(|(s, &v)| *s += f64::from(v));
-            }
-            sums
-        })
+        .map(|block| block_column_sums(block, cols))
         .collect::<Vec<_>>()
         .into_iter()
         .fold(vec![0.0; cols], |mut acc, partial| {
             acc.iter_mut().zip(partial).for_each(|(a, v)| *a += v);
             acc
         })
+}
+
+/// Column sums of one block of rows in `f64`; a function of its own so that LLVM vectorises it
+/// (inlined into a rayon closure, such loops stayed scalar).
+#[inline(never)]
+fn block_column_sums(block: &[f32], cols: usize) -> Vec<f64> {
+    let mut sums = vec![0.0f64; cols];
+    for row in block.chunks_exact(cols) {
+        sums.iter_mut()
+            .zip(row)
+            .for_each(|(s, &v)| *s += f64::from(v));
+    }
+    sums
 }
 
 /// `x · W + b` with `W: (in, out)` ([`crate::host::linear_rows`]); backward: `dx = dy · Wᵀ`,

@@ -437,20 +437,24 @@ impl FusedOp<2> for ResidualJoinOp {
         grad: Tensor<2>,
         [want_y, want_shortcut]: [bool; 2],
     ) -> [Option<Tensor<2>>; 2] {
-        let device = grad.device();
-        let dims = grad.dims();
-        let (ov, gv) = (HostView::new(&out), HostView::new(&grad));
-        let mut d = zeroed(ov.values().len());
-        d.par_chunks_mut(1 << 16)
-            .zip(gv.values().par_chunks(1 << 16))
-            .zip(ov.values().par_chunks(1 << 16))
-            .for_each(|((d, g), o)| {
-                for ((d, &g), &o) in d.iter_mut().zip(g).zip(o) {
-                    *d = if o > 0.0 { g } else { g * self.slope };
-                }
-            });
-        let d = from_host(d, dims, &device);
+        let ov = HostView::new(&out);
+        let slope = self.slope;
+        // Over the output gradient's buffer in place (copied first only if it is shared).
+        let d = crate::host::in_place(grad, |g| {
+            g.par_chunks_mut(1 << 16)
+                .zip(ov.values().par_chunks(1 << 16))
+                .for_each(|(g, o)| leaky_backward_in_place(g, o, slope));
+        });
         [want_y.then(|| d.clone()), want_shortcut.then_some(d)]
+    }
+}
+
+/// `g = g · (1 or slope)` by the sign of LeakyReLU's output `out` (the sign of its input, as
+/// the slope is positive); a kernel of its own so that it vectorises (see [`dx_in_place`]).
+#[inline(never)]
+fn leaky_backward_in_place(g: &mut [f32], out: &[f32], slope: f32) {
+    for (g, &o) in g.iter_mut().zip(out) {
+        *g *= if o > 0.0 { 1.0 } else { slope };
     }
 }
 
