@@ -7,7 +7,7 @@
 //! taken on the same [`squared_distance`] and the same (distance, index) keys.
 
 use crate::CloudError;
-use crate::neighbors::{Neighbor, check_finite, squared_distance};
+use crate::neighbors::{Neighbor, check_finite, neighbor_key, squared_distance};
 
 /// At most this many cells per point (and at least [`MIN_CELLS`]): a cloud with a far outlier
 /// gets larger cells instead of a grid that does not fit in memory.
@@ -186,16 +186,10 @@ impl RadiusGrid {
     ) -> Vec<Neighbor> {
         let mut keys = Vec::with_capacity(64);
         self.radius_keys(query, radius_m, max_neighbors, &mut keys);
-        keys.into_iter()
-            .map(|key| Neighbor {
-                index: (key & u64::from(u32::MAX)) as usize,
-                distance_sq: f32::from_bits((key >> 32) as u32),
-            })
-            .collect()
+        keys.into_iter().map(Neighbor::from_key).collect()
     }
 
-    /// [`RadiusGrid::radius`] as sorted keys `distance_sq bits << 32 | index` in `keys` (cleared
-    /// first): a non-negative f32's bits order like its value, so key order is (distance, index).
+    /// [`RadiusGrid::radius`] as sorted [`neighbor_key`]s in `keys` (cleared first).
     pub fn radius_keys(
         &self,
         query: &[f32; 3],
@@ -219,7 +213,7 @@ impl RadiusGrid {
             let mut kept = 0;
             for (((&x, &y), &z), &index) in xs.iter().zip(ys).zip(zs).zip(indices) {
                 let d = squared_distance(query, &[x, y, z]);
-                out[kept] = u64::from(d.to_bits()) << 32 | u64::from(index);
+                out[kept] = neighbor_key(d, index);
                 kept += usize::from(d < radius_sq);
             }
             keys.truncate(start + kept);

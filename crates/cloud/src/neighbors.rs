@@ -26,6 +26,24 @@ pub struct Neighbor {
     pub distance_sq: f32,
 }
 
+/// A neighbour as one sort key, `distance_sq bits << 32 | index`: a non-negative f32's bits order
+/// like its value, and indices fit in u32, so key order is (distance, index) order.
+#[inline]
+pub fn neighbor_key(distance_sq: f32, index: u32) -> u64 {
+    u64::from(distance_sq.to_bits()) << 32 | u64::from(index)
+}
+
+impl Neighbor {
+    /// The neighbour of a [`neighbor_key`].
+    #[inline]
+    pub fn from_key(key: u64) -> Self {
+        Self {
+            index: (key & u64::from(u32::MAX)) as usize,
+            distance_sq: f32::from_bits((key >> 32) as u32),
+        }
+    }
+}
+
 /// Squared Euclidean distance in f32, with the three squared components summed in ascending order.
 ///
 /// Summing in sorted order makes the result independent of axis order and signs, so it is exactly
@@ -202,8 +220,7 @@ impl KdTree {
         {
             return Vec::new();
         }
-        // Sort keys: a non-negative f32's bits order like its value, and indices fit in u32 (the
-        // tree holds at most u32::MAX points), so (distance, index) order is u64 order.
+        // Sort keys ([`neighbor_key`]; the tree holds at most u32::MAX points).
         let mut keys: Vec<u64> = Vec::with_capacity(64);
         tree.query(query)
             .within::<SquaredEuclidean<f32>>(inflate(radius_sq))
@@ -211,7 +228,7 @@ impl KdTree {
             .visit(|r| {
                 let d = squared_distance(query, &self.points[r.item as usize]);
                 if d < radius_sq {
-                    keys.push(u64::from(d.to_bits()) << 32 | u64::from(r.item));
+                    keys.push(neighbor_key(d, r.item));
                 }
             });
         match max_neighbors {
@@ -222,12 +239,7 @@ impl KdTree {
             _ => {}
         }
         keys.sort_unstable();
-        keys.into_iter()
-            .map(|key| Neighbor {
-                index: (key & u64::from(u32::MAX)) as usize,
-                distance_sq: f32::from_bits((key >> 32) as u32),
-            })
-            .collect()
+        keys.into_iter().map(Neighbor::from_key).collect()
     }
 
     /// Number of points with `distance_sq < radius_m * radius_m` (as [`KdTree::radius`] without a cap).

@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::CloudError;
 use crate::grid::RadiusGrid;
-use crate::neighbors::{KdTree, check_finite};
+use crate::neighbors::{KdTree, Neighbor, check_finite};
 use crate::voxel::{VoxelMode, voxel_subsample_points};
 
 /// More stages than this are rejected (each doubles the voxel size; the reference uses 4 or 5).
@@ -342,7 +342,7 @@ fn radius_table(
             };
             grid.radius_keys(q, radius_m, Some(limit), keys);
             for (slot, key) in slots.iter_mut().zip(keys.iter()) {
-                *slot = (key & u64::from(u32::MAX)) as usize + base;
+                *slot = Neighbor::from_key(*key).index + base;
             }
             keys.len()
         })
