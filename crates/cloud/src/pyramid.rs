@@ -205,7 +205,6 @@ impl Pyramid {
     }
 }
 
-/// One stage's two clouds with their KD-trees.
 /// The grids of one stage's (ref, src) clouds, as a neighbour search support.
 struct Support {
     ref_grid: RadiusGrid,
