@@ -4,7 +4,9 @@
 //! that size finds every candidate in the 27 cells around a query, with no tree descent. The
 //! answer is the one of [`KdTree::radius`](crate::neighbors::KdTree::radius) to the bit: the grid
 //! only proposes candidates, and the decision (inside the radius, which are nearest, the order) is
-//! taken on the same [`squared_distance`] and the same (distance, index) keys.
+//! taken on the same [`squared_distance`] and the same (distance, index) keys. Other searches
+//! bounded by a distance (the registration's verification) visit the same cells through
+//! [`RadiusGrid::visit_near`] and decide for themselves.
 
 use crate::CloudError;
 use crate::neighbors::{Neighbor, check_finite, neighbor_key, squared_distance};
@@ -23,18 +25,18 @@ pub struct RadiusGrid {
     inv_cell: f32,
     /// Cells per axis; x varies fastest in the linear cell index.
     dims: [usize; 3],
-    /// `starts[c]..starts[c + 1]` are the entries of cell `c` in `points` and `indices`.
+    /// `starts[c]..starts[c + 1]` are the entries of cell `c` in `coords` and `indices`.
     starts: Vec<u32>,
     /// The coordinates per axis of the points ordered by cell, then by index (apart, so that the
     /// distances of a run of candidates vectorise).
     coords: [Vec<f32>; 3],
-    /// The original index of each entry of `points`.
+    /// The original index of each entry of `coords`.
     indices: Vec<u32>,
 }
 
 impl RadiusGrid {
-    /// Builds the grid over `points` with cells of edge `cell_m` (the query radius is fastest; a
-    /// larger edge stays exact), enlarged where the cloud's extent would need more than
+    /// Builds the grid over `points` with cells of edge `cell_m` (any edge gives exact answers; the
+    /// query radius is fastest), enlarged where the cloud's extent would need more than
     /// max(8 n, 4096) cells. An empty slice gives a grid that finds nothing.
     ///
     /// # Errors
