@@ -115,15 +115,11 @@ const ROWS_PER_PARTIAL: usize = 4096;
 /// order.
 pub(crate) fn column_sums(values: &[f32], cols: usize) -> Vec<f64> {
     use rayon::prelude::*;
-    values
+    let partials = values
         .par_chunks(ROWS_PER_PARTIAL * cols)
         .map(|block| block_column_sums(block, cols))
-        .collect::<Vec<_>>()
-        .into_iter()
-        .fold(vec![0.0; cols], |mut acc, partial| {
-            acc.iter_mut().zip(partial).for_each(|(a, v)| *a += v);
-            acc
-        })
+        .collect();
+    crate::host::add_partials_in_order(partials, cols)
 }
 
 /// Column sums of one block of rows in `f64`; a function of its own so that LLVM vectorises it

@@ -307,6 +307,17 @@ pub fn cat_columns(parts: Vec<Tensor<2>>) -> Tensor<2> {
     from_host(out, [rows, width], &device)
 }
 
+/// The sum of per-block partial sums (each of length `len`), added in block order, so that a
+/// parallel reduction does not depend on the thread count.
+pub(crate) fn add_partials_in_order(partials: Vec<Vec<f64>>, len: usize) -> Vec<f64> {
+    partials
+        .into_iter()
+        .fold(vec![0.0; len], |mut acc, partial| {
+            acc.iter_mut().zip(partial).for_each(|(a, v)| *a += v);
+            acc
+        })
+}
+
 /// A zeroed buffer of `len` floats, written by the rayon pool: `vec![0.0; len]` zeroes a
 /// reused large block with one thread (or leaves fresh pages to fault one task at a time).
 pub(crate) fn zeroed(len: usize) -> Vec<f32> {

@@ -212,34 +212,27 @@ impl FusedOp<3> for GroupNormOp {
             .iter()
             .map(|&v| f64::from(v))
             .collect();
-        let beta = HostView::new(&bias);
         let rstd: Vec<f64> = variances
             .iter()
             .map(|v| 1.0 / (v + GROUP_NORM_EPS).sqrt())
             .collect();
         // The pre-activation z = x · scale + shift as the forward rounds it, for LeakyReLU's
         // derivative.
-        let (scale, shift): (Vec<f32>, Vec<f32>) = (0..c)
-            .map(|ch| {
-                let s = gamma[ch] / (variances[ch] + GROUP_NORM_EPS).sqrt();
-                (
-                    s as f32,
-                    (f64::from(beta.values()[ch]) - means[ch] * s) as f32,
-                )
-            })
-            .unzip();
+        let (scale, shift) = host::norm_affine(
+            &means,
+            &variances,
+            HostView::new(&weight).values(),
+            HostView::new(&bias).values(),
+            GROUP_NORM_EPS,
+        );
         let slope = self.slope.unwrap_or(1.0);
-        let sums = gv
+        let partials = gv
             .values()
             .par_chunks(ROWS_PER_PARTIAL * c)
             .zip(x.par_chunks(ROWS_PER_PARTIAL * c))
             .map(|(g, x)| dz_sums(g, x, &scale, &shift, slope))
-            .collect::<Vec<_>>()
-            .into_iter()
-            .fold(vec![0.0f64; 2 * c], |mut acc, partial| {
-                acc.iter_mut().zip(partial).for_each(|(a, v)| *a += v);
-                acc
-            });
+            .collect();
+        let sums = crate::host::add_partials_in_order(partials, 2 * c);
         // The view shares the gradient's buffer; without it, `dx` can take that buffer over.
         drop(gv);
         // Σ dz · x̂ = σ⁻¹ (Σ dz · x − mean · Σ dz), so the loop above reads no statistics.

@@ -309,12 +309,13 @@ pub fn max_pool_values(x: &[f32], width: usize, geometry: &ConvGeometry) -> Vec<
     out
 }
 
-/// Per-channel `Σ_rows d` and `Σ_rows d²` of `d = x[row, c] - shift[c]` in `f64`, in one pass,
+/// Per-channel `[Σ_rows d; Σ_rows d²]` of `d = x[row, c] - shift[c]` in `f64`, in one pass,
 /// in fixed row blocks added in order (so the result does not depend on the thread count).
 /// Accumulating per channel keeps the inner loop free of a serial dependency, so it vectorises.
-fn shifted_channel_sums(x: &[f32], shift: &[f64]) -> (Vec<f64>, Vec<f64>) {
+fn shifted_channel_sums(x: &[f32], shift: &[f64]) -> Vec<f64> {
     let c = shift.len();
-    x.par_chunks(ROWS_PER_PARTIAL * c)
+    let partials = x
+        .par_chunks(ROWS_PER_PARTIAL * c)
         .map(|block| {
             let mut sums = vec![0.0f64; 2 * c];
             let (first, second) = sums.split_at_mut(c);
@@ -329,14 +330,8 @@ fn shifted_channel_sums(x: &[f32], shift: &[f64]) -> (Vec<f64>, Vec<f64>) {
             }
             sums
         })
-        .collect::<Vec<_>>()
-        .into_iter()
-        .fold((vec![0.0; c], vec![0.0; c]), |(mut s1, mut s2), partial| {
-            let (p1, p2) = partial.split_at(c);
-            s1.iter_mut().zip(p1).for_each(|(a, v)| *a += v);
-            s2.iter_mut().zip(p2).for_each(|(a, v)| *a += v);
-            (s1, s2)
-        })
+        .collect();
+    crate::host::add_partials_in_order(partials, 2 * c)
 }
 
 /// The per-channel mean and variance of `(M, C)` rows with statistics per group of
@@ -348,13 +343,11 @@ fn group_statistics(x: &[f32], c: usize, groups: usize) -> (Vec<f64>, Vec<f64>) 
     let per_group = c / groups;
     let rows = x.len() / c;
     let count = (rows * per_group) as f64;
-    let shift: Vec<f64> = x.iter().take(c).map(|&v| f64::from(v)).collect();
-    let shift = if shift.len() == c {
-        shift
-    } else {
-        vec![0.0; c]
-    };
-    let (first, second) = shifted_channel_sums(x, &shift);
+    let shift: Vec<f64> = x.get(..c).map_or(vec![0.0; c], |row| {
+        row.iter().map(|&v| f64::from(v)).collect()
+    });
+    let sums = shifted_channel_sums(x, &shift);
+    let (first, second) = sums.split_at(c);
     let mut means = vec![0.0; c];
     let mut variances = vec![0.0; c];
     for g in 0..groups {
@@ -410,8 +403,9 @@ pub fn group_norm(
     (means, variances)
 }
 
-/// GroupNorm as a per-channel `x * scale + shift`.
-fn norm_affine(
+/// GroupNorm as a per-channel `x * scale + shift` (in `f32`, as the forward and the training
+/// backward both round it).
+pub(super) fn norm_affine(
     means: &[f64],
     variances: &[f64],
     weight: &[f32],
